@@ -1,0 +1,1 @@
+"""Preset TOML files, installed as package data (see pyproject.toml)."""

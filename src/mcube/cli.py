@@ -1,0 +1,222 @@
+"""The `mcube` command line: parses arguments and calls the library.
+
+Errors: every :class:`mcube.errors.McubeError` becomes one line on stderr,
+``mcube: error: ...``, and its documented exit code; a traceback only with
+``--debug``. See README "Errors and exit codes".
+"""
+from __future__ import annotations
+
+import logging
+import signal
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+app = typer.Typer(
+    name="mcube",
+    help="Medical volumes to accurate, print-ready surface meshes (LPS millimetres).",
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+_state = {"debug": False}
+
+
+@app.callback()
+def _root(
+    debug: bool = typer.Option(False, "--debug", help="Show tracebacks for errors."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="Only errors on stderr."),
+) -> None:
+    _state["debug"] = debug
+    logging.basicConfig(format="mcube: %(levelname)s: %(message)s", level=logging.ERROR if quiet else logging.WARNING,
+                        stream=sys.stderr, force=True)
+    logging.getLogger("mcube").setLevel(logging.DEBUG if debug else (logging.ERROR if quiet else logging.INFO))
+
+
+def _floats3(text: Optional[str], what: str):
+    if text is None:
+        return None
+    from .errors import UsageError
+
+    try:
+        vals = tuple(float(v) for v in text.replace("x", ",").split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != 3:
+        raise UsageError(f"{what} takes three numbers, e.g. 0.8,0.8,2.5; got {text!r}")
+    return vals
+
+
+def _frame(text: Optional[str]):
+    if text is None or text == "all":
+        return text
+    from .errors import UsageError
+
+    try:
+        return int(text)
+    except ValueError:
+        raise UsageError(f"--frame takes a frame number or 'all', got {text!r}") from None
+
+
+@app.command()
+def extract(
+    input: Path = typer.Argument(..., help="NIfTI/NRRD/MHA/.npy file, DICOM folder or file, DICOM SEG, RTSTRUCT."),
+    output: Optional[str] = typer.Option(None, "--output", "-o", help="Mesh file (.stl .ply .obj .3mf .glb) or folder/."),
+    iso: Optional[float] = typer.Option(None, "--iso", help="Isovalue (HU for CT). Default 0.5 for masks, 0 for distance fields."),
+    inside: Optional[str] = typer.Option(None, "--inside", help="above|below: which side of iso is the object."),
+    label: Optional[int] = typer.Option(None, "--label", help="One label of a label map (one mesh)."),
+    labels: Optional[str] = typer.Option(None, "--labels", help="all | 1,5,7 | liver,spleen: one mesh per label."),
+    label_table: Optional[Path] = typer.Option(None, "--label-table", help="Label names/colours (TOML, JSON, CSV, ITK-SNAP, Slicer .ctbl)."),
+    kind: Optional[str] = typer.Option(None, "--kind", help="Override value kind: intensity|labels|mask|probability|distance."),
+    preset: Optional[str] = typer.Option(None, "--preset", help="A preset from configs/ (see `mcube presets`)."),
+    config: Optional[Path] = typer.Option(None, "--config", help="TOML file with option values."),
+    frame: Optional[str] = typer.Option(None, "--frame", help="4-D images: frame number or 'all'."),
+    series: Optional[str] = typer.Option(None, "--series", help="DICOM SeriesInstanceUID to use (see `mcube info`)."),
+    spacing: Optional[str] = typer.Option(None, "--spacing", help=".npy input: voxel spacing in mm, e.g. 1,1,2.5."),
+    origin: Optional[str] = typer.Option(None, "--origin", help=".npy input: LPS origin of voxel 0 in mm."),
+    reference: Optional[Path] = typer.Option(None, "--reference", help="RTSTRUCT: the referenced CT folder."),
+    keep_largest: Optional[bool] = typer.Option(None, "--keep-largest/--keep-all", help="Keep only the largest component."),
+    min_volume: Optional[float] = typer.Option(None, "--min-volume", help="Drop components smaller than this (mm³)."),
+    smooth: Optional[int] = typer.Option(None, "--smooth", help="Taubin iterations (0 = off). Default 15."),
+    pass_band: Optional[float] = typer.Option(None, "--pass-band", help="Taubin pass-band k_pb (default 0.1)."),
+    decimate: Optional[float] = typer.Option(None, "--decimate", help="Fraction of faces removed, 0-1 (0 = off). Default 0.5."),
+    target_faces: Optional[int] = typer.Option(None, "--target-faces", help="Decimate to about this many faces."),
+    max_error: Optional[float] = typer.Option(None, "--max-error", help="Stop decimation at this deviation (mm)."),
+    raw: Optional[bool] = typer.Option(None, "--raw", help="Plain marching cubes: no cleanup, smoothing or decimation."),
+    fill_holes: Optional[bool] = typer.Option(None, "--fill-holes", help="Fill internal cavities before extraction."),
+    hollow: Optional[float] = typer.Option(None, "--hollow", help="Hollow to this wall thickness (mm)."),
+    mask_smooth: Optional[float] = typer.Option(None, "--mask-smooth", help="Label maps: Gaussian sigma (mm) on each mask."),
+    space: Optional[str] = typer.Option(None, "--space", help="lps (default) or ras."),
+    center: Optional[bool] = typer.Option(None, "--center", help="Move the mesh to the print-bed origin."),
+    strict: Optional[bool] = typer.Option(None, "--strict/--no-strict", help="Fail (write nothing) unless print-ready."),
+    normals: Optional[str] = typer.Option(None, "--normals", help="mesh|gradient|none (PLY/OBJ vertex normals)."),
+    engine: Optional[str] = typer.Option(None, "--engine", help="skimage|fast marching cubes."),
+    report: Optional[Path] = typer.Option(None, "--report", help="Report path (default: beside the mesh, .json)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing outputs."),
+    fmt: str = typer.Option("stl", "--format", help="Mesh format when -o is a folder: stl|ply|obj|3mf|glb."),
+    preview: Optional[Path] = typer.Option(None, "--preview", help="Also render a PNG preview."),
+    json_out: bool = typer.Option(False, "--json", help="Print the report as JSON on stdout."),
+) -> None:
+    """Extract a surface mesh and a measurement report."""
+    from .options import ExtractOptions
+    from .presets import load_config_file, load_preset
+
+    layers = []
+    if preset:
+        layers.append(load_preset(preset))
+    if config:
+        layers.append(load_config_file(config))
+    layers.append(dict(
+        iso=iso, inside=inside, label=label, labels=labels, label_table=str(label_table) if label_table else None,
+        kind=kind, frame=_frame(frame), series=series, spacing=_floats3(spacing, "--spacing"),
+        origin=_floats3(origin, "--origin"), reference=str(reference) if reference else None,
+        keep_largest=keep_largest, min_volume_mm3=min_volume, smooth=smooth, pass_band=pass_band,
+        decimate=decimate, target_faces=target_faces, max_error_mm=max_error, raw=raw, fill_holes=fill_holes,
+        hollow_mm=hollow, mask_smooth_mm=mask_smooth, space=space, center=center, strict=strict,
+        normals=normals, engine=engine,
+    ))
+    opts = ExtractOptions.merged(*layers)
+    from .job import run_extract
+
+    rep = run_extract(input, output, opts, report=report, overwrite=overwrite, fmt="." + fmt.lower().lstrip("."))
+    if preview is not None:
+        from .preview import render_report_meshes
+
+        render_report_meshes(rep, preview, overwrite=overwrite)
+    if json_out:
+        import json
+
+        typer.echo(json.dumps(rep, indent=2, default=str))
+    else:
+        from .summary import summarize
+
+        typer.echo(summarize(rep))
+
+
+@app.command()
+def info(
+    input: Path = typer.Argument(..., help="Volume file or DICOM folder."),
+    show_phi: bool = typer.Option(False, "--show-phi", help="Also show patient identifiers (names, IDs, dates)."),
+    json_out: bool = typer.Option(False, "--json", help="JSON output."),
+) -> None:
+    """Geometry, value range and DICOM series found, without identifiers."""
+    from .info import describe
+
+    d = describe(input, show_phi=show_phi)
+    if json_out:
+        import json
+
+        typer.echo(json.dumps(d, indent=2, default=str))
+    else:
+        from .summary import format_info
+
+        typer.echo(format_info(d))
+
+
+@app.command()
+def presets() -> None:
+    """List the presets in configs/."""
+    from .presets import list_presets, load_preset
+
+    for name, desc in list_presets().items():
+        vals = ", ".join(f"{k}={v}" for k, v in load_preset(name).items())
+        typer.echo(f"{name:12s} {desc}\n{'':12s} {vals}")
+
+
+@app.command()
+def check(
+    meshes: List[Path] = typer.Argument(..., help="STL/PLY/OBJ/3MF files."),
+    json_out: bool = typer.Option(False, "--json", help="JSON output."),
+) -> None:
+    """Print-readiness check; exit 0 only when every mesh is print-ready."""
+    from .checkcmd import run_check
+
+    code = run_check(meshes, json_out=json_out)
+    raise typer.Exit(code)
+
+
+def _on_sigterm(signum, frame):
+    # Unwind through the atomic writers (they delete their temporary files).
+    raise KeyboardInterrupt
+
+
+def main(argv: list[str] | None = None) -> None:
+    import click
+
+    from .errors import McubeError
+
+    argv = sys.argv[1:] if argv is None else argv
+    debug = "--debug" in argv
+    try:
+        signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:  # not in the main thread (tests calling main())
+        pass
+    cmd = typer.main.get_command(app)
+    try:
+        code = cmd.main(args=argv, prog_name="mcube", standalone_mode=False)
+    except McubeError as exc:
+        if debug:
+            raise
+        sys.stderr.write(f"mcube: error: {exc}\n")
+        sys.exit(exc.exit_code)
+    except click.ClickException as exc:
+        exc.show()
+        sys.exit(2)
+    except (KeyboardInterrupt, click.exceptions.Abort):
+        sys.stderr.write("mcube: interrupted; partial outputs removed\n")
+        sys.exit(130)
+    except MemoryError:
+        if debug:
+            raise
+        sys.stderr.write("mcube: error: out of memory; try a smaller input, --labels subsets, or a machine with more RAM\n")
+        sys.exit(8)
+    except Exception as exc:  # a bug: say so, briefly
+        if debug:
+            raise
+        sys.stderr.write(f"mcube: internal error: {type(exc).__name__}: {exc} (rerun with --debug for a traceback)\n")
+        sys.exit(70)
+    sys.exit(code if isinstance(code, int) else 0)

@@ -1,0 +1,1 @@
+"""Loaders and writers at the edges of the pipeline, one module per format."""

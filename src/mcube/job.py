@@ -1,0 +1,260 @@
+"""One `mcube extract` job: input path in, mesh file(s) and a JSON report out.
+
+Used by the CLI and, per case, by `mcube batch`. All checks that can fail
+cheaply (output exists, folder unwritable, bad option combinations) run before
+the volume is loaded; all files are written atomically, meshes first and the
+report last, so a report on disk means its meshes are complete.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .errors import EmptyResultError, UsageError, ValidationError
+from .io.atomic import atomic_write_text, check_writable
+from .model import Mesh, Volume
+from .options import ExtractOptions
+from .pipeline import MESH_EXTS, MULTI_BODY_EXTS, Result, Target, input_stem, mesh_one
+
+log = logging.getLogger("mcube")
+
+
+@dataclass
+class OutputPlan:
+    """Where things go. ``folder`` set: one file per structure inside it."""
+
+    mesh_path: Path | None  # single file (one mesh, or multi-body .3mf/.glb/.obj)
+    folder: Path | None
+    ext: str
+    report_path: Path
+
+
+def plan_outputs(input_path: Path, output: str | Path | None, multi: bool, report: str | Path | None,
+                 fmt: str = ".stl") -> OutputPlan:
+    """Decide file names from ``-o``: a folder (ends with / or exists as one) or a mesh file."""
+    stem = input_stem(Path(input_path))
+    out = Path(output) if output is not None else Path(".")
+    is_dir = output is None or str(output).endswith(("/", "\\")) or out.is_dir() or out.suffix == ""
+    if is_dir:
+        if multi:
+            folder = out / stem if output is None else out
+            rep = Path(report) if report else folder / f"{stem}.json"
+            return OutputPlan(None, folder, fmt, rep)
+        mesh_path = out / f"{stem}{fmt}"
+    else:
+        ext = out.suffix.lower()
+        if ext not in MESH_EXTS:
+            raise UsageError(f"unknown output format {ext!r}; use one of {', '.join(MESH_EXTS)} or a folder")
+        if multi and ext not in MULTI_BODY_EXTS:
+            raise UsageError(
+                f"several structures cannot go into one {ext} file; give a folder (-o out/) or a .3mf/.glb/.obj file"
+            )
+        mesh_path = out
+    rep = Path(report) if report else mesh_path.with_suffix(".json")
+    return OutputPlan(mesh_path, None, mesh_path.suffix.lower(), rep)
+
+
+def _targets(volume: Volume | list[Volume], opts: ExtractOptions) -> tuple[list[Target], bool]:
+    """Expand the loaded input into structures to mesh; returns (targets, multi)."""
+    if isinstance(volume, list):
+        # Several volumes: 4-D frames, or per-ROI / per-segment masks.
+        targets = []
+        for i, v in enumerate(volume):
+            lab = v.meta.get("label", i + 1 if v.kind == "mask" else None)
+            name = v.meta.get("name") or v.label_names.get(1) or (f"frame{v.meta['frame']}" if "frame" in v.meta else None)
+            color = v.label_colors.get(1) if v.label_colors else None
+            targets.append(Target(v, opts.iso, opts.inside, None, name or f"structure_{i + 1}", color,
+                                  extra={"label": lab}))
+        return targets, True
+    if opts.label is not None:
+        if volume.kind not in ("labels", "mask"):
+            raise UsageError(f"--label needs a label map or mask; this input holds {volume.kind} values (try --kind labels)")
+        lab = int(opts.label)
+        return [Target(volume, None, None, lab, volume.label_names.get(lab), volume.label_colors.get(lab))], False
+    if volume.kind == "labels" and opts.labels is not None:
+        from .labels import resolve_labels, builtin_table, load_label_table
+
+        table = load_label_table(opts.label_table) if opts.label_table else None
+        names = dict(volume.label_names)
+        if table is not None:
+            names.update(table.names if hasattr(table, "names") else {})
+        present = _present_labels(volume.data)
+        ids = resolve_labels(opts.labels, present, table if table is not None else _volume_table(volume))
+        return [Target(volume, None, None, int(i), names.get(int(i), f"label_{int(i)}"),
+                       volume.label_colors.get(int(i))) for i in ids], True
+    if opts.labels is not None and volume.kind != "labels":
+        if volume.kind == "mask" and str(opts.labels).strip() in ("all", "1"):
+            return [Target(volume, 0.5, "above")], False
+        raise UsageError(f"--labels needs a label map; this input holds {volume.kind} values (use --kind labels to force)")
+    return [Target(volume, opts.iso, opts.inside)], False
+
+
+def _present_labels(data: np.ndarray) -> list[int]:
+    if np.issubdtype(data.dtype, np.integer) and data.min() >= 0 and data.max() < 1 << 16:
+        counts = np.bincount(data.ravel())
+        return [int(i) for i in np.flatnonzero(counts) if i != 0]
+    return [int(v) for v in np.unique(data) if v != 0]
+
+
+def _volume_table(volume: Volume):
+    from .labels import LabelTable, builtin_table
+
+    if volume.label_names:
+        return LabelTable.from_names(volume.label_names) if hasattr(LabelTable, "from_names") else None
+    return builtin_table("totalsegmentator")
+
+
+def run_extract(input_path: str | Path, output: str | Path | None, opts: ExtractOptions, *,
+                report: str | Path | None = None, overwrite: bool = False, fmt: str = ".stl") -> dict:
+    """Run one extract job and return its report (also written to disk)."""
+    from .io.load import load_volume
+    from .io.mesh_write import write_mesh
+
+    t_start = time.perf_counter()
+    input_path = Path(input_path)
+    multi_hint = opts.labels is not None or (opts.frame == "all")
+    if output is not None and not str(output).endswith(("/", "\\")) and Path(output).suffix.lower() in MESH_EXTS:
+        plan = plan_outputs(input_path, output, multi_hint, report, fmt)
+        check_writable(plan.mesh_path, overwrite)
+        check_writable(plan.report_path, overwrite)
+    t0 = time.perf_counter()
+    volume = load_volume(input_path, frame=opts.frame, spacing=opts.spacing, origin=opts.origin,
+                         series_uid=opts.series, kind=opts.kind, reference=opts.reference)
+    load_s = time.perf_counter() - t0
+    targets, multi = _targets(volume, opts)
+    plan = plan_outputs(input_path, output, multi, report, fmt)
+    for p in _planned_files(plan, targets):
+        check_writable(p, overwrite)
+    results: list[Result] = []
+    for tgt in targets:
+        try:
+            results.append(mesh_one(tgt, opts))
+        except EmptyResultError as exc:
+            if not multi:
+                raise
+            log.warning("%s: %s", tgt.name, exc)
+            results.append(Result(Mesh(np.zeros((0, 3)), np.zeros((0, 3))), {"label": tgt.label, "name": tgt.name,
+                                                                              "error": str(exc)}))
+    good = [r for r in results if not r.mesh.is_empty]
+    if not good:
+        raise EmptyResultError("no structure produced a surface: " + "; ".join(r.report.get("error", "") for r in results))
+    if opts.strict:
+        bad = [r for r in good if not r.report.get("print_ready")]
+        if bad:
+            r = bad[0]
+            who = f"{r.report.get('name')}: " if multi else ""
+            raise ValidationError(f"{who}mesh is not print-ready ({'; '.join(r.report['problems'])}); nothing written")
+    meshes = [_final_space(r.mesh, opts, volume) for r in good]
+    written = _write_meshes(plan, meshes, good, opts)
+    rep = _report(input_path, volume, opts, results, written, load_s, time.perf_counter() - t_start, multi)
+    atomic_write_text(plan.report_path, json.dumps(rep, indent=2, default=_json_default) + "\n")
+    rep["report_path"] = str(plan.report_path)
+    return rep
+
+
+def _planned_files(plan: OutputPlan, targets: list[Target]) -> list[Path]:
+    files = [plan.report_path]
+    if plan.mesh_path is not None:
+        files.append(plan.mesh_path)
+    else:
+        from .labels import safe_filename
+
+        names = [t.name or f"label_{t.label}" for t in targets]
+        files += [plan.folder / f"{n}{plan.ext}" for n in _unique_safe(names, safe_filename)]
+    return files
+
+
+def _unique_safe(names, safe_filename):
+    seen: dict[str, int] = {}
+    out = []
+    for n in names:
+        s = safe_filename(n)
+        if s in seen:
+            seen[s] += 1
+            s = f"{s}_{seen[s]}"
+        else:
+            seen[s] = 1
+        out.append(s)
+    return out
+
+
+def _final_space(mesh: Mesh, opts: ExtractOptions, volume) -> Mesh:
+    if opts.center:
+        lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
+        shift = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
+        mesh = mesh.copy_with(vertices=mesh.vertices - shift)
+    return mesh.to_space(opts.space)
+
+
+def _write_meshes(plan: OutputPlan, meshes: list[Mesh], results: list[Result], opts) -> list[str]:
+    from .io.mesh_write import write_mesh
+
+    if plan.mesh_path is not None:
+        write_mesh(meshes if len(meshes) > 1 or plan.ext in (".3mf", ".glb") else meshes[0], plan.mesh_path,
+                   space=opts.space)
+        for r in results:
+            r.report["file"] = plan.mesh_path.name
+        return [str(plan.mesh_path)]
+    from .labels import safe_filename
+
+    names = _unique_safe([m.name or f"label_{m.label}" for m in meshes], safe_filename)
+    out = []
+    for m, r, n in zip(meshes, results, names):
+        p = plan.folder / f"{n}{plan.ext}"
+        write_mesh(m, p, space=opts.space)
+        r.report["file"] = p.name
+        out.append(str(p))
+    return out
+
+
+def _report(input_path, volume, opts, results, written, load_s, total_s, multi) -> dict:
+    vol0 = volume[0] if isinstance(volume, list) else volume
+    warnings = list(vol0.meta.get("warnings", []))
+    head = {
+        "mcube_version": __version__,
+        "input": input_path.name,
+        "source": vol0.meta.get("source"),
+        "modality": vol0.meta.get("modality"),
+        "space": opts.space,
+        "shape": list(vol0.shape),
+        "spacing_mm": [round(float(s), 6) for s in vol0.spacing],
+        "outputs": [Path(w).name for w in written],
+        "seconds": round(total_s, 3),
+        "load_seconds": round(load_s, 3),
+        "options": {k: v for k, v in opts.to_dict().items() if v not in (None, False)},
+        "warnings": warnings,
+    }
+    if multi:
+        head["labels"] = [r.report for r in results]
+        good = [r.report for r in results if "volume_mm3" in r.report]
+        head["volume_mm3"] = float(sum(g["volume_mm3"] for g in good))
+        head["volume_ml"] = head["volume_mm3"] / 1000
+        head["surface_area_mm2"] = float(sum(g["surface_area_mm2"] for g in good))
+        head["faces"] = int(sum(g["faces"] for g in good))
+        head["watertight"] = all(g["watertight"] for g in good)
+        head["manifold"] = all(g["manifold"] for g in good)
+        return head
+    r = results[0].report
+    if opts.space == "RAS" and r.get("bbox_mm"):
+        lo, hi = np.array(r["bbox_mm"])
+        lo, hi = lo * [-1, -1, 1], hi * [-1, -1, 1]
+        r["bbox_mm"] = [np.minimum(lo, hi).tolist(), np.maximum(lo, hi).tolist()]
+    return {**head, **r, "warnings": warnings + r.get("warnings", [])}
+
+
+def _json_default(o):
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

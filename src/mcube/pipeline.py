@@ -1,0 +1,201 @@
+"""The extract pipeline: load -> (fill/hollow) -> extract -> clean -> smooth
+-> decimate -> validate -> measure -> write, configured by ExtractOptions.
+
+Each stage is a plain function from :mod:`mcube.stages`; this module only
+composes them, times them, and records what each did to the surface so the
+report shows the volume drift of smoothing and decimation.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import EmptyResultError, UsageError, ValidationError
+from .model import Mesh, Volume
+from .options import ExtractOptions
+
+log = logging.getLogger("mcube")
+
+MESH_EXTS = (".stl", ".ply", ".obj", ".3mf", ".glb")
+MULTI_BODY_EXTS = (".3mf", ".glb", ".obj")
+
+
+@dataclass
+class Result:
+    """One finished structure: the final mesh and its report entry."""
+
+    mesh: Mesh
+    report: dict
+    raw: Mesh | None = None
+
+
+@dataclass
+class Target:
+    """Something to mesh: a volume (or crop) plus how to extract it."""
+
+    volume: Volume
+    iso: float | None
+    inside: str | None
+    label: int | None = None
+    name: str | None = None
+    color: tuple | None = None
+    extra: dict = field(default_factory=dict)
+
+
+def input_stem(path: Path) -> str:
+    name = path.name.rstrip("/") or "mesh"
+    for ext in (".nii.gz", ".nii", ".nrrd", ".nhdr", ".mha", ".mhd", ".npy", ".dcm"):
+        if name.lower().endswith(ext):
+            return name[: -len(ext)] or "mesh"
+    return name
+
+
+def stage_record(name: str, t0: float, mesh: Mesh) -> dict:
+    from .stages.measure import signed_volume
+
+    return {
+        "name": name,
+        "seconds": round(time.perf_counter() - t0, 4),
+        "faces": mesh.n_faces,
+        "volume_mm3": signed_volume(mesh.vertices, mesh.faces),
+    }
+
+
+def inside_voxel_count(volume: Volume, iso: float, inside: str, label: int | None) -> int:
+    from .stages.extract import tie_free_level
+
+    if label is not None:
+        return int(np.count_nonzero(volume.data == label))
+    level = tie_free_level(volume.data, iso, inside)
+    return int(np.count_nonzero(volume.data > level if inside == "above" else volume.data < level))
+
+
+def process_mesh(mesh: Mesh, opts: ExtractOptions) -> tuple[Mesh, list[dict], list[str]]:
+    """Run cleanup, smoothing and decimation on an extracted surface."""
+    stages: list[dict] = []
+    warnings: list[str] = []
+    if opts.raw:
+        return mesh, stages, warnings
+    if opts.keep_largest or opts.min_volume_mm3 > 0:
+        from .stages.clean import remove_components
+
+        t0 = time.perf_counter()
+        mesh = remove_components(mesh, keep_largest=opts.keep_largest, min_volume_mm3=opts.min_volume_mm3)
+        stages.append(stage_record("clean", t0, mesh))
+        if mesh.is_empty:
+            raise EmptyResultError(
+                f"no component is larger than --min-volume {opts.min_volume_mm3:g} mm³; lower it"
+            )
+    if opts.smooth > 0:
+        from .stages.smooth import taubin
+
+        t0 = time.perf_counter()
+        mesh = taubin(mesh, opts.smooth, pass_band=opts.pass_band)
+        stages.append(stage_record("smooth", t0, mesh))
+    if opts.decimate > 0 or opts.target_faces or opts.max_error_mm:
+        from .stages.decimate import decimate
+
+        t0 = time.perf_counter()
+        out = decimate(
+            mesh,
+            reduction=opts.decimate,
+            target_faces=opts.target_faces,
+            max_error_mm=opts.max_error_mm,
+        )
+        mesh, dec_warn = _unpack_decimation(out)
+        warnings += dec_warn
+        stages.append(stage_record("decimate", t0, mesh))
+    return mesh, stages, warnings
+
+
+def _unpack_decimation(out) -> tuple[Mesh, list[str]]:
+    if isinstance(out, Mesh):
+        return out, list(getattr(out, "warnings", []) or [])
+    mesh = getattr(out, "mesh", None)
+    if mesh is None:
+        mesh, info = out
+        return mesh, list(getattr(info, "warnings", []) or [])
+    return mesh, list(getattr(out, "warnings", []) or [])
+
+
+def mesh_one(target: Target, opts: ExtractOptions) -> Result:
+    """Extract, post-process, validate and measure one structure."""
+    from .stages.extract import extract_surface, resolve_iso
+    from .stages.measure import measure
+
+    vol = target.volume
+    stages: list[dict] = []
+    warnings: list[str] = []
+    iso, inside = (0.5, "above") if target.label is not None else resolve_iso(vol, target.iso, target.inside)
+    if opts.fill_holes or opts.hollow_mm:
+        vol, iso, inside, vstages = _volume_stages(vol, iso, inside, target.label, opts)
+        stages += vstages
+        label = None
+    else:
+        label = target.label
+    voxels = inside_voxel_count(vol, iso, inside, label) if not opts.hollow_mm else None
+    t0 = time.perf_counter()
+    raw = extract_surface(vol, iso, inside=inside, label=label, engine=opts.engine)
+    stages.append(stage_record("extract", t0, raw))
+    mesh, post, post_warn = process_mesh(raw, opts)
+    stages += post
+    warnings += post_warn
+    mesh = mesh.copy_with(label=target.label, name=target.name, color=target.color)
+    t0 = time.perf_counter()
+    rep = measure(mesh)
+    from .check import check_mesh
+
+    chk = check_mesh(mesh)
+    rep["print_ready"] = chk.print_ready
+    rep["problems"] = list(chk.problems)
+    rep["self_intersections"] = getattr(chk, "self_intersections", None)
+    stages.append({"name": "validate", "seconds": round(time.perf_counter() - t0, 4), "faces": mesh.n_faces,
+                   "volume_mm3": rep["volume_mm3"]})
+    if opts.deviation and post:
+        from .stages.deviation import surface_deviation
+
+        t0 = time.perf_counter()
+        dmax, dmean = surface_deviation(mesh, raw)
+        rep["max_deviation_mm"], rep["mean_deviation_mm"] = float(dmax), float(dmean)
+        stages.append({"name": "deviation", "seconds": round(time.perf_counter() - t0, 4),
+                       "faces": mesh.n_faces, "volume_mm3": rep["volume_mm3"]})
+    else:
+        rep["max_deviation_mm"] = rep["mean_deviation_mm"] = 0.0 if not post else None
+    rep["raw_volume_mm3"] = stages[[s["name"] for s in stages].index("extract")]["volume_mm3"]
+    rep["voxel_volume_mm3"] = None if voxels is None else voxels * vol.voxel_volume_mm3
+    if opts.hollow_mm:
+        rep["material_volume_mm3"] = rep["volume_mm3"]
+    rep["iso"] = iso
+    rep["inside"] = inside
+    rep["stages"] = stages
+    rep["warnings"] = warnings
+    if target.label is not None:
+        rep = {"label": target.label, "name": target.name, **rep}
+    return Result(mesh=mesh, report=rep, raw=raw)
+
+
+def _volume_stages(vol: Volume, iso, inside, label, opts):
+    """Mask-level stages: cavity filling and hollowing turn the target into a 0/1 mask."""
+    stages = []
+    if label is not None:
+        vol = vol.with_data((vol.data == label).view(np.uint8), kind="mask")
+        iso, inside = 0.5, "above"
+    if opts.fill_holes:
+        from .stages.fill import fill_cavities
+
+        t0 = time.perf_counter()
+        vol = fill_cavities(vol, iso, inside)
+        iso, inside = 0.5, "above"
+        stages.append({"name": "fill_holes", "seconds": round(time.perf_counter() - t0, 4)})
+    if opts.hollow_mm:
+        from .stages.hollow import hollow
+
+        t0 = time.perf_counter()
+        vol = hollow(vol, opts.hollow_mm, level=iso, inside=inside)
+        iso, inside = 0.5, "above"
+        stages.append({"name": "hollow", "seconds": round(time.perf_counter() - t0, 4)})
+    return vol, iso, inside, stages

@@ -1,0 +1,1 @@
+"""Pipeline stages: plain functions from Volume/Mesh to Mesh."""

@@ -1,0 +1,217 @@
+"""Isosurface extraction: a Volume in, a closed, outward, world-space Mesh out.
+
+What this stage guarantees, whatever the input:
+
+* vertices in world millimetres through the *full* affine (spacing, direction
+  cosines, origin - oblique and sheared grids included);
+* triangles wound outward: the signed volume is positive, also when the affine
+  mirrors the index order (negative determinant) and for ``inside="below"``;
+* closed surfaces where the object touches the edge of the array (the crop is
+  padded with an outside value);
+* no cracks or zero-area triangles from ties: when voxel values can equal the
+  isovalue exactly (integer HU at an integer iso), the level is moved half a
+  quantisation step off the grid - for integer data ``--iso 300`` means
+  "inside = value >= 300", extracted at 299.5 (see FIELD-NOTES, skimage #8116).
+"""
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numpy as np
+
+from ..errors import EmptyResultError, UsageError
+from ..model import Mesh, Volume
+
+Inside = Literal["above", "below"]
+
+#: Default isovalue and side per value kind (intensity has none: the user says).
+DEFAULT_ISO = {"mask": 0.5, "labels": 0.5, "probability": 0.5, "distance": 0.0}
+DEFAULT_INSIDE = {"distance": "below"}
+
+
+def resolve_iso(volume: Volume, iso: float | None, inside: Inside | None) -> tuple[float, Inside]:
+    """Fill in the isovalue and side from the value kind when not given."""
+    if inside is None:
+        inside = DEFAULT_INSIDE.get(volume.kind, "above")  # type: ignore[assignment]
+    if inside not in ("above", "below"):
+        raise UsageError(f"--inside must be 'above' or 'below', got {inside!r}")
+    if iso is None:
+        if volume.kind not in DEFAULT_ISO:
+            raise UsageError("intensity data needs an isovalue: pass --iso VALUE (e.g. --iso 300 for bone in CT)")
+        iso = DEFAULT_ISO[volume.kind]
+    if not math.isfinite(iso):
+        raise UsageError(f"--iso must be a finite number, got {iso}")
+    return float(iso), inside
+
+
+def tie_free_level(data: np.ndarray, iso: float, inside: Inside) -> float:
+    """The level actually extracted: ``iso`` moved off any exact voxel value.
+
+    Integer data, integral iso: half a step toward the outside, so "inside"
+    includes the voxels equal to iso. Float data containing the exact value:
+    the next representable value of the data's dtype toward the outside that
+    no voxel holds (the marching cubes kernels compare in that dtype, so a
+    midpoint would round back onto the tie).
+    """
+    toward_outside = -1.0 if inside == "above" else 1.0
+    if np.issubdtype(data.dtype, np.integer) or data.dtype == bool:
+        return iso + 0.5 * toward_outside if float(iso).is_integer() else iso
+    ft = data.dtype.type
+    level = ft(iso)
+    if float(level) != iso and not np.any(data == level):
+        return iso
+    while np.any(data == level):
+        level = np.nextafter(level, ft(toward_outside * np.inf))
+    return float(level)
+
+
+def _inside_mask(data: np.ndarray, level: float, inside: Inside) -> np.ndarray:
+    return data > level if inside == "above" else data < level
+
+
+def _bbox(mask: np.ndarray) -> tuple[slice, ...] | None:
+    """Bounding box of True voxels, one axis reduction at a time (no index arrays)."""
+    out = []
+    for ax in range(3):
+        other = tuple(a for a in range(3) if a != ax)
+        hit = np.flatnonzero(mask.any(axis=other))
+        if hit.size == 0:
+            return None
+        out.append(slice(int(hit[0]), int(hit[-1]) + 1))
+    return tuple(out)
+
+
+def _pad_value(data: np.ndarray, vmin, vmax, level: float, inside: Inside):
+    """An outside value for the pad; the data's own extreme when it is outside.
+
+    The pad takes part in the edge interpolation, so it must be a value the
+    data really has (0 for a 0/1 mask, air for CT); only when every voxel is
+    inside do we invent one, a full unit beyond the level.
+    """
+    if inside == "above":
+        value = vmin if vmin < level else math.floor(level) - 1
+    else:
+        value = vmax if vmax > level else math.ceil(level) + 1
+    if np.issubdtype(data.dtype, np.integer):
+        info = np.iinfo(data.dtype)
+        if not info.min <= value <= info.max:
+            raise UsageError(f"cannot pad {data.dtype} data outside iso {level}; use a float input")
+    return data.dtype.type(value)
+
+
+def marching_cubes_index(block: np.ndarray, level: float, inside: Inside, engine: str = "skimage"):
+    """Run marching cubes on an already padded block; vertices in block index space.
+
+    Returns ``(verts float64 (N,3), faces int64 (M,3))`` with positive signed
+    volume in index space.
+    """
+    if engine == "fast":
+        from .mc_engine import marching_cubes_fast
+
+        return marching_cubes_fast(block, level, inside=inside)
+    if engine != "skimage":
+        raise UsageError(f"unknown engine {engine!r}; use 'skimage' or 'fast'")
+    from skimage.measure import marching_cubes
+
+    # skimage wants float32; the copy is 2x an int16 crop, never a float64 4x.
+    arr = block if block.dtype == np.float32 else block.astype(np.float32)
+    grad = "descent" if inside == "above" else "ascent"
+    verts, faces, _, _ = marching_cubes(arr, level, method="lewiner", gradient_direction=grad, allow_degenerate=False)
+    # Measured: skimage's winding gives negative signed volume in index space
+    # for both gradient directions; flip to outward (tests/test_extract.py).
+    return verts.astype(np.float64), faces[:, ::-1].astype(np.int64)
+
+
+def extract_surface(
+    volume: Volume,
+    iso: float | None = None,
+    *,
+    inside: Inside | None = None,
+    label: int | None = None,
+    engine: str = "skimage",
+) -> Mesh:
+    """Extract the closed isosurface of ``volume`` in world millimetres.
+
+    Parameters
+    ----------
+    volume : Volume
+    iso : float, optional
+        Isovalue in the data's units (HU for CT). Defaults by kind: 0.5 for
+        masks, labels and probabilities, 0 for distance fields.
+    inside : {"above", "below"}, optional
+        Which side is the object. Default "below" for distance fields (inside
+        negative), else "above".
+    label : int, optional
+        For label maps: extract the surface of ``data == label`` at 0.5.
+    engine : {"skimage", "fast"}
+        Marching-cubes implementation (same guarantees).
+
+    Returns
+    -------
+    Mesh
+        Outward-wound triangles; ``Mesh.label`` set when ``label`` was given.
+
+    Raises
+    ------
+    EmptyResultError
+        No voxel is inside (iso outside the value range, label absent, empty mask).
+    """
+    data = volume.data
+    if label is not None:
+        label = int(label)
+        mask = data == label
+        if not mask.any():
+            present = np.unique(data[data != 0])[:20] if data.size < 50_000_000 else "…"
+            raise EmptyResultError(f"label {label} is not present; labels found: {_fmt_labels(present)}")
+        vol = volume.with_data(mask.view(np.uint8), kind="mask")
+        mesh = extract_surface(vol, 0.5, inside="above", engine=engine)
+        mesh.label = label
+        mesh.name = volume.label_names.get(label)
+        mesh.color = volume.label_colors.get(label)
+        return mesh
+    if volume.kind == "labels" and iso is None:
+        # A multi-label map without a label: the union of all labels (> 0).
+        vol = volume.with_data((data > 0).view(np.uint8), kind="mask")
+        return extract_surface(vol, 0.5, inside="above", engine=engine)
+
+    iso, inside = resolve_iso(volume, iso, inside)
+    if data.dtype == bool:
+        data = data.view(np.uint8)
+    elif data.dtype == np.float64 or data.dtype == np.float16:
+        # Both engines compare in float32; resolve ties on the values they see.
+        data = data.astype(np.float32)
+    vmin, vmax = data.min(), data.max()
+    level = tie_free_level(data, iso, inside)
+    if (inside == "above" and not vmax > level) or (inside == "below" and not vmin < level):
+        raise EmptyResultError(
+            f"no surface at iso {iso:g} ({'inside above' if inside == 'above' else 'inside below'}); "
+            f"values span {_fmt(vmin)}…{_fmt(vmax)}"
+        )
+    box = _bbox(_inside_mask(data, level, inside))
+    assert box is not None  # guaranteed by the range check above
+    # One voxel of real data around the inside region keeps the interpolation
+    # exact at the crop border; beyond the array we pad with an outside value.
+    lo = [max(s.start - 1, 0) for s in box]
+    hi = [min(s.stop + 1, n) for s, n in zip(box, data.shape)]
+    crop = data[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+    pad = _pad_value(data, vmin, vmax, level, inside)
+    block = np.pad(crop, 1, mode="constant", constant_values=pad)
+    verts, faces = marching_cubes_index(block, level, inside, engine)
+    verts += np.asarray(lo, dtype=np.float64) - 1.0
+    a = volume.affine
+    world = verts @ a[:3, :3].T + a[:3, 3]
+    if np.linalg.det(a[:3, :3]) < 0:
+        faces = faces[:, ::-1]
+    return Mesh(world, np.ascontiguousarray(faces))
+
+
+def _fmt(v) -> str:
+    v = float(v)
+    return f"{v:.0f}" if v.is_integer() else f"{v:.4g}"
+
+
+def _fmt_labels(vals) -> str:
+    if isinstance(vals, str):
+        return vals
+    return ", ".join(str(int(v)) for v in vals) or "none"
