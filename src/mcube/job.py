@@ -62,52 +62,36 @@ def plan_outputs(input_path: Path, output: str | Path | None, multi: bool, repor
 
 def _targets(volume: Volume | list[Volume], opts: ExtractOptions) -> tuple[list[Target], bool]:
     """Expand the loaded input into structures to mesh; returns (targets, multi)."""
+    from .labels import LabelTable, builtin_table, load_label_table, present_labels, resolve_labels
+
+    user_table = load_label_table(opts.label_table) if opts.label_table else None
     if isinstance(volume, list):
-        # Several volumes: 4-D frames, or per-ROI / per-segment masks.
-        targets = []
-        for i, v in enumerate(volume):
-            lab = v.meta.get("label", i + 1 if v.kind == "mask" else None)
-            name = v.meta.get("name") or v.label_names.get(1) or (f"frame{v.meta['frame']}" if "frame" in v.meta else None)
-            color = v.label_colors.get(1) if v.label_colors else None
-            targets.append(Target(v, opts.iso, opts.inside, None, name or f"structure_{i + 1}", color,
-                                  extra={"label": lab}))
-        return targets, True
+        if volume and "frame" in volume[0].meta:  # 4-D, --frame all
+            return [Target(v, opts.iso, opts.inside, name=f"frame{v.meta['frame']}") for v in volume], True
+        # Per-structure masks (overlapping SEG segments, RTSTRUCT ROIs), each cropped to its box.
+        ids = [int(v.meta.get("label", i + 1)) for i, v in enumerate(volume)]
+        table = LabelTable.from_names({i: v.meta.get("name") or f"structure_{i}" for i, v in zip(ids, volume)})
+        keep = set(resolve_labels(opts.labels or "all", ids, table.merged(user_table)))
+        return [Target(v, 0.5, "above", name=v.meta.get("name") or f"structure_{i}", color=v.meta.get("color"),
+                       report_label=i) for i, v in zip(ids, volume) if i in keep], True
     if opts.label is not None:
         if volume.kind not in ("labels", "mask"):
             raise UsageError(f"--label needs a label map or mask; this input holds {volume.kind} values (try --kind labels)")
         lab = int(opts.label)
-        return [Target(volume, None, None, lab, volume.label_names.get(lab), volume.label_colors.get(lab))], False
-    if volume.kind == "labels" and opts.labels is not None:
-        from .labels import resolve_labels, builtin_table, load_label_table
-
-        table = load_label_table(opts.label_table) if opts.label_table else None
-        names = dict(volume.label_names)
-        if table is not None:
-            names.update(table.names if hasattr(table, "names") else {})
-        present = _present_labels(volume.data)
-        ids = resolve_labels(opts.labels, present, table if table is not None else _volume_table(volume))
-        return [Target(volume, None, None, int(i), names.get(int(i), f"label_{int(i)}"),
-                       volume.label_colors.get(int(i))) for i in ids], True
-    if opts.labels is not None and volume.kind != "labels":
+        name = volume.label_names.get(lab) or (user_table.name(lab) if user_table and lab in user_table else None)
+        return [Target(volume, None, None, lab, name, volume.label_colors.get(lab))], False
+    if opts.labels is not None:
         if volume.kind == "mask" and str(opts.labels).strip() in ("all", "1"):
             return [Target(volume, 0.5, "above")], False
-        raise UsageError(f"--labels needs a label map; this input holds {volume.kind} values (use --kind labels to force)")
+        if volume.kind != "labels":
+            raise UsageError(
+                f"--labels needs a label map; this input holds {volume.kind} values (use --kind labels to force)")
+        table = LabelTable.from_volume(volume) if volume.label_names else builtin_table("totalsegmentator")
+        table = table.merged(user_table)
+        ids = resolve_labels(opts.labels, present_labels(volume.data), table)
+        return [Target(volume, None, None, int(i), table.name(int(i)),
+                       volume.label_colors.get(int(i)) or table.color(int(i))) for i in ids], True
     return [Target(volume, opts.iso, opts.inside)], False
-
-
-def _present_labels(data: np.ndarray) -> list[int]:
-    if np.issubdtype(data.dtype, np.integer) and data.min() >= 0 and data.max() < 1 << 16:
-        counts = np.bincount(data.ravel())
-        return [int(i) for i in np.flatnonzero(counts) if i != 0]
-    return [int(v) for v in np.unique(data) if v != 0]
-
-
-def _volume_table(volume: Volume):
-    from .labels import LabelTable, builtin_table
-
-    if volume.label_names:
-        return LabelTable.from_names(volume.label_names) if hasattr(LabelTable, "from_names") else None
-    return builtin_table("totalsegmentator")
 
 
 def run_extract(input_path: str | Path, output: str | Path | None, opts: ExtractOptions, *,

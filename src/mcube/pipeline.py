@@ -43,7 +43,7 @@ class Target:
     label: int | None = None
     name: str | None = None
     color: tuple | None = None
-    extra: dict = field(default_factory=dict)
+    report_label: int | None = None  # id shown in the report when not extracting by label
 
 
 def input_stem(path: Path) -> str:
@@ -144,7 +144,16 @@ def mesh_one(target: Target, opts: ExtractOptions) -> Result:
     mesh, post, post_warn = process_mesh(raw, opts)
     stages += post
     warnings += post_warn
-    mesh = mesh.copy_with(label=target.label, name=target.name, color=target.color)
+    mesh = mesh.copy_with(label=target.label if target.label is not None else target.report_label,
+                          name=target.name, color=target.color)
+    if opts.normals != "none":
+        from .stages.normals import gradient_normals, mesh_normals
+
+        if opts.normals == "gradient":
+            field = vol if label is None else vol.with_data((vol.data == label).view(np.uint8), kind="mask")
+            mesh.normals = gradient_normals(mesh, field, inside=inside)
+        else:
+            mesh.normals = mesh_normals(mesh)
     t0 = time.perf_counter()
     rep = measure(mesh)
     from .check import check_mesh
@@ -173,8 +182,9 @@ def mesh_one(target: Target, opts: ExtractOptions) -> Result:
     rep["inside"] = inside
     rep["stages"] = stages
     rep["warnings"] = warnings
-    if target.label is not None:
-        rep = {"label": target.label, "name": target.name, **rep}
+    shown = target.label if target.label is not None else target.report_label
+    if shown is not None or target.name is not None:
+        rep = {"label": shown, "name": target.name, **rep}
     return Result(mesh=mesh, report=rep, raw=raw)
 
 

@@ -9,7 +9,11 @@ from .errors import UsageError
 
 
 def _config_dir():
-    return resources.files("mcube.configs")
+    """Installed: the package data ``mcube.configs``; from a source tree: ``configs/``."""
+    try:
+        return resources.files("mcube.configs")
+    except ModuleNotFoundError:
+        return Path(__file__).resolve().parents[2] / "configs"
 
 
 def list_presets() -> dict[str, str]:

@@ -113,8 +113,9 @@ def nonmanifold_vertices(faces: np.ndarray, n_vertices: int) -> int:
     n = 3 * m
     g = coo_matrix((np.ones(rows.size, dtype=np.int8), (rows, cols)), shape=(n, n))
     _, lab = connected_components(g, directed=False)
-    groups = np.unique(np.stack([corner_v, lab], 1), axis=0)
-    per_vertex = np.bincount(groups[:, 0], minlength=n_vertices)
+    # Distinct (vertex, group) pairs as one int64 key: a 1-D unique, not a row-wise one.
+    keys = np.unique(corner_v.astype(np.int64) * np.int64(n) + lab)
+    per_vertex = np.bincount(keys // n, minlength=n_vertices)
     return int(np.count_nonzero(per_vertex > 1))
 
 

@@ -1,0 +1,150 @@
+"""The command line end to end: sample data, report keys, exit codes, atomic outputs."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import nibabel as nib
+import numpy as np
+import pytest
+
+import phantoms as P
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE = REPO / "sample_data"
+
+
+def run(*args, cwd=None, timeout=300):
+    """Run `python -m mcube ARGS` in a subprocess (the real entry point, exit codes included)."""
+    env = dict(os.environ)
+    src = str(REPO / "src")
+    env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
+    return subprocess.run([sys.executable, "-m", "mcube", *map(str, args)], capture_output=True, text=True,
+                          cwd=cwd, env=env, timeout=timeout)
+
+
+REPORT_KEYS = {"volume_mm3", "volume_ml", "surface_area_mm2", "voxel_volume_mm3", "faces", "vertices",
+               "components", "watertight", "manifold", "bbox_mm", "space", "iso", "stages"}
+
+
+def test_readme_run_command_on_sample_data(tmp_path):
+    res = run("extract", SAMPLE / "ct_phantom.nii.gz", "--iso", "300", "-o", str(tmp_path) + "/")
+    assert res.returncode == 0, res.stderr
+    stl = tmp_path / "ct_phantom.stl"
+    rep = json.loads((tmp_path / "ct_phantom.json").read_text())
+    assert stl.stat().st_size == 84 + 50 * rep["faces"]
+    assert REPORT_KEYS <= rep.keys()
+    assert rep["watertight"] and rep["manifold"] and rep["print_ready"], rep["problems"]
+    assert rep["space"] == "LPS" and rep["iso"] == 300
+    assert [s["name"] for s in rep["stages"]][:1] == ["extract"]
+    names = [s["name"] for s in rep["stages"]]
+    assert "smooth" in names and "decimate" in names  # on by default
+    # Smoothing and decimation keep the volume within 1 % of plain marching cubes.
+    assert rep["volume_mm3"] == pytest.approx(rep["raw_volume_mm3"], rel=0.01)
+    # The phantom's bone: column cortex+marrow, two rib arcs, left marker; all in the body.
+    lo, hi = np.array(rep["bbox_mm"])
+    assert np.all(lo > [-48, -40, -60]) and np.all(hi < [48, 40, 60])
+    assert "mL" in res.stdout
+
+
+def test_left_marker_stays_left(tmp_path):
+    """The sample phantom's only bone sphere at patient left (+x LPS) must be at +x in the STL."""
+    res = run("extract", SAMPLE / "ct_phantom.nii.gz", "--iso", "950", "--raw", "-o", tmp_path / "m.stl")
+    assert res.returncode == 0, res.stderr
+    rep = json.loads((tmp_path / "m.json").read_text())
+    lo, hi = np.array(rep["bbox_mm"])
+    # Only the 1000 HU marker exceeds 950 HU: centred at (30, -12, 0) LPS, radius 5.
+    assert np.allclose((lo + hi) / 2, [30, -12, 0], atol=1.0)
+    assert np.allclose(hi - lo, 10, atol=2.5)
+
+
+def test_ras_output_negates_x_and_y(tmp_path):
+    a = run("extract", SAMPLE / "mask_ellipsoid.nii.gz", "--preset", "mask", "--raw", "-o", tmp_path / "a.stl")
+    b = run("extract", SAMPLE / "mask_ellipsoid.nii.gz", "--preset", "mask", "--raw", "--space", "ras",
+            "-o", tmp_path / "b.stl")
+    assert a.returncode == 0 and b.returncode == 0, a.stderr + b.stderr
+    ra, rb = (json.loads((tmp_path / f"{n}.json").read_text()) for n in "ab")
+    assert rb["space"] == "RAS"
+    la, ha = np.array(ra["bbox_mm"])
+    lb, hb = np.array(rb["bbox_mm"])
+    assert np.allclose(lb[:2], -ha[:2]) and np.allclose(hb[:2], -la[:2]) and np.allclose(lb[2], la[2])
+    assert (tmp_path / "b.stl").read_bytes()[:80].find(b"SPACE=RAS") >= 0
+
+
+def test_mask_preset_volume_against_analytic(tmp_path):
+    res = run("extract", SAMPLE / "mask_ellipsoid.nii.gz", "--preset", "mask", "-o", tmp_path / "e.stl", "--json")
+    assert res.returncode == 0, res.stderr
+    rep = json.loads(res.stdout)
+    analytic = 4 / 3 * math.pi * 20 * 14 * 10
+    assert rep["voxel_volume_mm3"] == pytest.approx(analytic, rel=0.02)
+    assert rep["volume_mm3"] == pytest.approx(rep["voxel_volume_mm3"], rel=0.02)
+    assert rep["watertight"] and rep["manifold"]
+
+
+def test_missing_input_exit_code_and_one_line(tmp_path):
+    res = run("extract", tmp_path / "nope.nii.gz", "--iso", "300", "-o", tmp_path / "x.stl")
+    assert res.returncode == 3
+    assert res.stderr.strip().count("\n") == 0 and "does not exist" in res.stderr
+    assert "Traceback" not in res.stderr
+    assert not list(tmp_path.iterdir())
+
+
+def test_iso_outside_range(tmp_path):
+    res = run("extract", SAMPLE / "ct_phantom.nii.gz", "--iso", "5000", "-o", tmp_path / "x.stl")
+    assert res.returncode == 6 and "no surface at iso 5000" in res.stderr and "values span -" in res.stderr
+    assert not list(tmp_path.iterdir())
+
+
+def test_existing_output_refused_without_overwrite(tmp_path):
+    out = tmp_path / "x.stl"
+    out.write_bytes(b"keep me")
+    res = run("extract", SAMPLE / "mask_ellipsoid.nii.gz", "--preset", "mask", "-o", out)
+    assert res.returncode == 7 and "--overwrite" in res.stderr
+    assert out.read_bytes() == b"keep me"
+    res = run("extract", SAMPLE / "mask_ellipsoid.nii.gz", "--preset", "mask", "-o", out, "--overwrite")
+    assert res.returncode == 0, res.stderr
+    assert out.stat().st_size > 84
+
+
+def test_intensity_without_iso_is_a_usage_error(tmp_path):
+    res = run("extract", SAMPLE / "ct_phantom.nii.gz", "-o", tmp_path / "x.stl")
+    assert res.returncode == 2 and "--iso" in res.stderr
+
+
+def test_debug_shows_traceback(tmp_path):
+    res = run("--debug", "extract", tmp_path / "nope.nii", "--iso", "1", "-o", tmp_path / "x.stl")
+    assert res.returncode != 0 and "Traceback" in res.stderr
+
+
+def test_presets_and_help_and_python_m():
+    res = run("presets")
+    assert res.returncode == 0
+    for name in ("bone", "skin", "soft_tissue", "mask", "sdf", "print"):
+        assert name in res.stdout
+    assert run("--help").returncode == 0
+
+
+def test_info_lists_geometry():
+    res = run("info", SAMPLE / "ct_phantom.nii.gz", "--json")
+    assert res.returncode == 0, res.stderr
+    d = json.loads(res.stdout)
+    assert d["shape"] == [96, 80, 48] and d["spacing_mm"] == [1.0, 1.0, 2.5]
+    assert d["value_range"][0] == -1000
+
+
+def test_sdf_from_npy(tmp_path):
+    shape = (40, 40, 30)
+    a = P.make_affine((1.0, 1.0, 1.5), origin=(-20.0, -20.0, -20.0))
+    sdf = P.sphere_sdf(P.world_grid(shape, a), (0.0, 0.0, 2.0), 12.0).astype(np.float32)
+    np.save(tmp_path / "sdf.npy", sdf)
+    res = run("extract", tmp_path / "sdf.npy", "--spacing", "1,1,1.5", "--origin", "-20,-20,-20", "--preset", "sdf",
+              "--raw", "-o", tmp_path / "s.ply", "--json")
+    assert res.returncode == 0, res.stderr
+    rep = json.loads(res.stdout)
+    assert rep["volume_mm3"] == pytest.approx(4 / 3 * math.pi * 12**3, rel=0.005)
+    lo, hi = np.array(rep["bbox_mm"])
+    assert np.allclose((lo + hi) / 2, [0, 0, 2], atol=0.2)
