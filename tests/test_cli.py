@@ -137,14 +137,14 @@ def test_info_lists_geometry():
 
 
 def test_sdf_from_npy(tmp_path):
-    shape = (40, 40, 30)
+    shape = (44, 44, 32)
     a = P.make_affine((1.0, 1.0, 1.5), origin=(-20.0, -20.0, -20.0))
-    sdf = P.sphere_sdf(P.world_grid(shape, a), (0.0, 0.0, 2.0), 12.0).astype(np.float32)
+    sdf = P.sphere_sdf(P.world_grid(shape, a), (0.0, 0.0, 2.0), 16.0).astype(np.float32)
     np.save(tmp_path / "sdf.npy", sdf)
     res = run("extract", tmp_path / "sdf.npy", "--spacing", "1,1,1.5", "--origin", "-20,-20,-20", "--preset", "sdf",
               "--raw", "-o", tmp_path / "s.ply", "--json")
     assert res.returncode == 0, res.stderr
     rep = json.loads(res.stdout)
-    assert rep["volume_mm3"] == pytest.approx(4 / 3 * math.pi * 12**3, rel=0.005)
+    assert rep["volume_mm3"] == pytest.approx(4 / 3 * math.pi * 16**3, rel=0.005)
     lo, hi = np.array(rep["bbox_mm"])
     assert np.allclose((lo + hi) / 2, [0, 0, 2], atol=0.2)

@@ -46,9 +46,12 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
             os.fsync(fh.fileno())
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        if isinstance(exc, OSError):
+            # Disk full, quota, target is a folder...: the user's to fix, not a bug.
+            raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
         raise
 
 

@@ -454,8 +454,8 @@ def _is_truncated(h: SliceHeader) -> bool:
     from pydicom.uid import UID
 
     ts = UID(h.transfer_syntax) if h.transfer_syntax else None
-    if ts is not None and (ts.is_compressed or ts.is_deflated):
-        return False
+    if ts is not None and (not ts.is_transfer_syntax or ts.is_compressed or ts.is_deflated):
+        return False  # unknown syntax: the decoder decides (and skips the file if it fails)
     if not (h.rows and h.cols and h.bits_allocated):
         return True
     need = h.rows * h.cols * h.n_frames * h.samples_per_pixel * h.bits_allocated // 8

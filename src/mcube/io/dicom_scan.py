@@ -197,6 +197,25 @@ class DicomScan:
         return next((s for s in self.series if s.series_uid == series_uid), None)
 
 
+def parse_all(ds) -> None:
+    """Convert every raw element of ``ds`` now (recursing into sequences).
+
+    pydicom decodes element values lazily, on first access, so a corrupt
+    value (an unknown VR, a sequence item cut short) raises wherever the
+    value is first read - far from the ``dcmread`` call and its error
+    handling. Calling this right after ``dcmread`` moves those errors to
+    where the file is read. Pixel data (group 7FE0) is left alone: it may be
+    deferred and large, and its decoders report their own errors.
+    """
+    for tag in list(ds.keys()):
+        if tag.group == 0x7FE0:
+            continue
+        elem = ds[tag]
+        if elem.VR == "SQ":
+            for item in elem.value:
+                parse_all(item)
+
+
 def _num(ds, key, default=None, cast=float):
     value = ds.get(key)
     if value is None or value == "":
@@ -346,6 +365,7 @@ def scan_dicom(path: str | os.PathLike, *, recursive: bool = True) -> DicomScan:
                 # Pixel Data is parsed but deferred (not read): its offset lets
                 # the loader read native pixels straight into numpy.
                 ds = pydicom.dcmread(f, force=True, defer_size=1024, specific_tags=SCAN_TAGS + ["PixelData"])
+                parse_all(ds)
                 modality = _non_image_modality(ds)
                 uid = str(ds.get("SeriesInstanceUID", ""))
                 if modality is not None:

@@ -98,9 +98,12 @@ def _read_dataset(path: Path, stop_before_pixels: bool = False):
             what = "no DICOM SEG" if not segs else f"{len(segs)} DICOM SEG files"
             raise InputFormatError(f"{path} holds {what}; give the SEG file itself")
         path = segs[0]
+    from .dicom_scan import parse_all
+
     try:
         ds = pydicom.dcmread(path, stop_before_pixels=stop_before_pixels)
-    except (InvalidDicomError, EOFError, ValueError, OSError) as exc:
+        parse_all(ds)  # pydicom decodes lazily: corrupt values must fail here, not inside highdicom
+    except Exception as exc:  # noqa: BLE001 - pydicom raises a dozen types on corrupt files
         raise InputFormatError(f"{path} is not a readable DICOM file ({type(exc).__name__})") from None
     sop_class = str(ds.get("SOPClassUID", ""))
     if sop_class not in SEG_SOP_CLASSES:
@@ -216,7 +219,7 @@ def _get_volume(seg, path: Path, **kwargs):
         if "overlap" in str(exc):
             raise
         raise GeometryError(f"{path}: SEG frames do not form a regular 3-D grid ({_first_line(exc)})") from None
-    except (ValueError, KeyError, IndexError) as exc:
+    except (ValueError, KeyError, IndexError, AttributeError, TypeError) as exc:  # missing/garbled attributes
         msg = _first_line(exc)
         if "spacing" in msg or "regular" in msg or "position" in msg or "orientation" in msg or "volume" in msg:
             raise GeometryError(f"{path}: SEG frames do not form a regular 3-D grid ({msg})") from None

@@ -86,9 +86,12 @@ def _read(path: str | Path):
             what = "no RTSTRUCT" if not found else f"{len(found)} RTSTRUCT files"
             raise InputFormatError(f"{path} holds {what}; give the RTSTRUCT file itself")
         path = found[0]
+    from .dicom_scan import parse_all
+
     try:
         ds = pydicom.dcmread(path)
-    except (InvalidDicomError, EOFError, ValueError, OSError) as exc:
+        parse_all(ds)  # pydicom decodes lazily: corrupt values must fail here, not mid-rasterisation
+    except Exception as exc:  # noqa: BLE001 - pydicom raises a dozen types on corrupt files
         raise InputFormatError(f"{path} is not a readable DICOM file ({type(exc).__name__})") from None
     if str(ds.get("SOPClassUID", "")) != RTSTRUCT_SOP_CLASS and ds.get("Modality") != "RTSTRUCT":
         raise InputFormatError(f"{path} is not an RTSTRUCT (modality {ds.get('Modality', 'unknown')})")
