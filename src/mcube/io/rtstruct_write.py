@@ -32,8 +32,9 @@ The file
 RT Structure Set IOD: Patient and General Study modules copied from the
 reference (the structure set belongs to that patient's study; the values are
 never logged or put in messages), RT Series with a new Series Instance UID,
-Frame of Reference, General Equipment, Structure Set (Referenced Frame of Reference -> Study ->
-Series -> every image of the reference), ROI Contour (ROIDisplayColor,
+Frame of Reference, General Equipment, Structure Set (Referenced Frame of
+Reference -> Study -> Series -> every image of the reference), ROI Contour
+(ROIDisplayColor,
 ContourImageSequence per contour), RT ROI Observations, SOP Common with a new
 SOP Instance UID, UTF-8 character set. Implicit VR Little Endian, the
 transfer syntax every DICOM reader supports and the one without the 64 KB
@@ -309,15 +310,21 @@ def _structures(items) -> list[tuple[str, object, int | None, str | None, tuple 
                 name = it.meta.get("name") or it.label_names.get(1)
                 out.append(("mask", it, None, name, it.label_colors.get(1) or it.meta.get("color")))
             elif it.kind == "labels":
-                vals = np.unique(it.data)
-                for v in (int(x) for x in vals if x != 0):
-                    out.append(("label", it, v, it.label_names.get(v), it.label_colors.get(v)))
+                for v in _present(it.data):
+                    out.append(("label", it, v, it.label_names.get(v) or f"label_{v}", it.label_colors.get(v)))
             else:
                 raise UsageError(f"contours need meshes, masks or label maps; got a volume of {it.kind} values "
-                                 "(mesh it first with mcube extract, or pass --kind mask)")
+                                 "(give a mask, or mesh it first with mcube extract)")
         else:
             raise UsageError(f"cannot write {type(it).__name__} as an RTSTRUCT structure")
     return out
+
+
+def _present(data: np.ndarray) -> list[int]:
+    """Nonzero label values present, ascending (bincount: one pass, no sort of the volume)."""
+    if np.issubdtype(data.dtype, np.integer) and data.size and data.min() >= 0 and data.max() < 1 << 16:
+        return [int(i) for i in np.flatnonzero(np.bincount(data.ravel())) if i != 0]
+    return [int(v) for v in np.unique(data) if v != 0]
 
 
 def load_structures(paths: Sequence[str | os.PathLike], *, labels: str | None = None,
@@ -348,8 +355,7 @@ def load_structures(paths: Sequence[str | os.PathLike], *, labels: str | None = 
         vol = load_volume(p)
         for v in vol if isinstance(vol, list) else [vol]:
             if v.kind == "labels" and labels not in (None, "", "all"):
-                present = [int(x) for x in np.unique(v.data) if x != 0]
-                keep = resolve_labels(labels, present, LabelTable(v.label_names))
+                keep = resolve_labels(labels, _present(v.data), LabelTable(v.label_names))
                 v = v.with_data(np.where(np.isin(v.data, keep), v.data, 0).astype(v.data.dtype))
             if v.kind == "mask" and not (v.meta.get("name") or v.label_names.get(1)):
                 v = v.with_data(v.data, label_names={1: _stem(p)})
@@ -366,7 +372,7 @@ def load_structures(paths: Sequence[str | os.PathLike], *, labels: str | None = 
             elif obj.kind == "mask":
                 renamed.append(obj.with_data(obj.data, label_names={1: next(it)}, meta={**obj.meta, "name": None}))
             else:
-                ids = [int(x) for x in np.unique(obj.data) if x != 0]
+                ids = _present(obj.data)
                 renamed.append(obj.with_data(obj.data, label_names={**obj.label_names, **{i: next(it) for i in ids}}))
         out = renamed
     return out
@@ -520,7 +526,8 @@ def _volume_contours(vol: Volume, value, ref: Volume, normal, heights, name: str
         contours, _ = _mesh_on_slices(extract_surface(sub, 0.5), normal, heights)
         return contours
     arr, offset = placed
-    outside = int(np.sum((np.arange(arr.shape[2]) + offset[2] < 0) | (np.arange(arr.shape[2]) + offset[2] >= ref.shape[2])))
+    k_ref = np.arange(arr.shape[2]) + offset[2]
+    outside = int(np.sum((k_ref < 0) | (k_ref >= ref.shape[2])))
     if outside:
         raise GeometryError(f"ROI {name!r} has voxels on {outside} slice(s) beyond the reference series; "
                             "give the complete series the mask was drawn on")
