@@ -7,6 +7,7 @@ report last, so a report on disk means its meshes are complete.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import time
@@ -20,7 +21,7 @@ from .errors import EmptyResultError, UsageError, ValidationError
 from .io.atomic import atomic_write_text, check_writable
 from .model import Mesh, Volume
 from .options import ExtractOptions
-from .pipeline import MESH_EXTS, MULTI_BODY_EXTS, Result, Target, input_stem, mesh_one
+from .pipeline import MESH_EXTS, MULTI_BODY_EXTS, Result, Target, input_stem, mesh_labels, mesh_one
 
 log = logging.getLogger("mcube")
 
@@ -116,6 +117,10 @@ def run_extract(input_path: str | Path, output: str | Path | None, opts: Extract
     for p in _planned_files(plan, targets):
         check_writable(p, overwrite)
     results: list[Result] = []
+    label_targets = [t for t in targets if t.label is not None and t.volume is volume]
+    if label_targets and len(label_targets) == len(targets):
+        results = mesh_labels(volume, targets, opts)
+        targets = []
     for tgt in targets:
         try:
             results.append(mesh_one(tgt, opts))
@@ -135,9 +140,18 @@ def run_extract(input_path: str | Path, output: str | Path | None, opts: Extract
             who = f"{r.report.get('name')}: " if multi else ""
             raise ValidationError(f"{who}mesh is not print-ready ({'; '.join(r.report['problems'])}); nothing written")
     meshes = [_final_space(r.mesh, opts, volume) for r in good]
-    written = _write_meshes(plan, meshes, good, opts)
-    rep = _report(input_path, volume, opts, results, written, load_s, time.perf_counter() - t_start, multi)
-    atomic_write_text(plan.report_path, json.dumps(rep, indent=2, default=_json_default) + "\n")
+    planned = [p for p in _planned_files(plan, targets) if not p.exists()]
+    try:
+        written = _write_meshes(plan, meshes, good, opts)
+        rep = _report(input_path, volume, opts, results, written, load_s, time.perf_counter() - t_start, multi)
+        atomic_write_text(plan.report_path, json.dumps(rep, indent=2, default=_json_default) + "\n")
+    except BaseException:
+        # A failed or interrupted job leaves no outputs: the meshes already
+        # renamed into place go too (files that were there before are kept).
+        for p in planned:
+            with contextlib.suppress(OSError):
+                p.unlink()
+        raise
     rep["report_path"] = str(plan.report_path)
     return rep
 

@@ -37,7 +37,11 @@ class ExtractOptions:
     # Mesh stages
     keep_largest: bool = False
     min_volume_mm3: float = 0.0
-    smooth: int = DEFAULT_SMOOTH  # Taubin iterations (one = a lambda and a mu pass)
+    # Taubin iterations (one = a lambda and a mu pass). None = automatic: 15 for
+    # scans and masks; 0 for label maps, whose masks are already smoothed by
+    # the Gaussian + volume-matched level (Taubin on top shrinks thin labels
+    # such as ribs by 2-15 %, measured on TotalSegmentator's example).
+    smooth: int | None = None
     pass_band: float = 0.1
     decimate: float = DEFAULT_DECIMATE  # fraction of faces removed (VTK TargetReduction)
     target_faces: int | None = None
@@ -74,7 +78,7 @@ class ExtractOptions:
             raise UsageError(f"--inside must be 'above' or 'below', got {self.inside!r}")
         if not 0.0 <= self.decimate < 1.0:
             raise UsageError(f"--decimate must be in [0, 1) (fraction of faces removed), got {self.decimate}")
-        if self.smooth < 0:
+        if self.smooth is not None and self.smooth < 0:
             raise UsageError(f"--smooth must be >= 0, got {self.smooth}")
         if self.target_faces is not None and self.target_faces < 4:
             raise UsageError("--target-faces must be at least 4")
@@ -91,6 +95,11 @@ class ExtractOptions:
             raise UsageError(f"--normals must be mesh, gradient or none, got {self.normals!r}")
         if self.engine not in ("skimage", "fast"):
             raise UsageError(f"--engine must be skimage or fast, got {self.engine!r}")
+
+    def smooth_iterations(self, label_map: bool) -> int:
+        if self.smooth is not None:
+            return int(self.smooth)
+        return 0 if label_map else DEFAULT_SMOOTH
 
     def to_dict(self) -> dict:
         return asdict(self)

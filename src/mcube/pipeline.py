@@ -74,7 +74,7 @@ def inside_voxel_count(volume: Volume, iso: float, inside: str, label: int | Non
     return int(np.count_nonzero(volume.data > level if inside == "above" else volume.data < level))
 
 
-def process_mesh(mesh: Mesh, opts: ExtractOptions) -> tuple[Mesh, list[dict], list[str]]:
+def process_mesh(mesh: Mesh, opts: ExtractOptions, *, label_map: bool = False) -> tuple[Mesh, list[dict], list[str]]:
     """Run cleanup, smoothing and decimation on an extracted surface."""
     stages: list[dict] = []
     warnings: list[str] = []
@@ -90,11 +90,12 @@ def process_mesh(mesh: Mesh, opts: ExtractOptions) -> tuple[Mesh, list[dict], li
             raise EmptyResultError(
                 f"no component is larger than --min-volume {opts.min_volume_mm3:g} mm³; lower it"
             )
-    if opts.smooth > 0:
+    iterations = opts.smooth_iterations(label_map)
+    if iterations > 0:
         from .stages.smooth import taubin
 
         t0 = time.perf_counter()
-        mesh = taubin(mesh, opts.smooth, pass_band=opts.pass_band)
+        mesh = taubin(mesh, iterations, pass_band=opts.pass_band)
         stages.append(stage_record("smooth", t0, mesh))
     if opts.decimate > 0 or opts.target_faces or opts.max_error_mm:
         from .stages.decimate import decimate
@@ -125,11 +126,9 @@ def _unpack_decimation(out) -> tuple[Mesh, list[str]]:
 def mesh_one(target: Target, opts: ExtractOptions) -> Result:
     """Extract, post-process, validate and measure one structure."""
     from .stages.extract import extract_surface, resolve_iso
-    from .stages.measure import measure
 
     vol = target.volume
     stages: list[dict] = []
-    warnings: list[str] = []
     iso, inside = (0.5, "above") if target.label is not None else resolve_iso(vol, target.iso, target.inside)
     if opts.fill_holes or opts.hollow_mm:
         vol, iso, inside, vstages = _volume_stages(vol, iso, inside, target.label, opts)
@@ -141,23 +140,67 @@ def mesh_one(target: Target, opts: ExtractOptions) -> Result:
     t0 = time.perf_counter()
     raw = extract_surface(vol, iso, inside=inside, label=label, engine=opts.engine)
     stages.append(stage_record("extract", t0, raw))
-    mesh, post, post_warn = process_mesh(raw, opts)
-    stages += post
-    warnings += post_warn
-    mesh = mesh.copy_with(label=target.label if target.label is not None else target.report_label,
-                          name=target.name, color=target.color)
-    if opts.normals != "none":
-        from .stages.normals import gradient_normals, mesh_normals
+    field = None
+    if opts.normals == "gradient":
+        field = vol if label is None else vol.with_data((vol.data == label).view(np.uint8), kind="mask")
+    extra = {"material_volume_mm3": None} if opts.hollow_mm else {}
+    res = finish_mesh(raw, stages, opts, target=target, iso=iso, inside=inside,
+                      voxel_volume_mm3=None if voxels is None else voxels * vol.voxel_volume_mm3,
+                      normals_field=field)
+    if opts.hollow_mm:
+        res.report["material_volume_mm3"] = res.report["volume_mm3"]
+    return res
 
-        if opts.normals == "gradient":
-            field = vol if label is None else vol.with_data((vol.data == label).view(np.uint8), kind="mask")
-            mesh.normals = gradient_normals(mesh, field, inside=inside)
-        else:
-            mesh.normals = mesh_normals(mesh)
+
+def mesh_labels(volume: Volume, targets: list[Target], opts: ExtractOptions) -> list[Result]:
+    """All labels of one label map: one locating pass, per-label crops, parallel extraction."""
+    from .stages.labels_extract import extract_labels
+
+    if opts.fill_holes or opts.hollow_mm or opts.engine != "skimage":
+        return [mesh_one(t, opts) for t in targets]  # mask-level stages work per label
+    by_label = {t.label: t for t in targets}
+    t0 = time.perf_counter()
+    sigma = 0.0 if opts.raw else opts.mask_smooth_mm
+    found = extract_labels(volume, list(by_label), smooth_mask_sigma_mm=sigma, preserve_volume=not opts.raw)
+    per_label_s = (time.perf_counter() - t0) / max(len(found), 1)
+    results = []
+    for lm in found:
+        tgt = by_label[lm.label]
+        stage = {"name": "extract", "seconds": round(per_label_s, 4), "faces": lm.mesh.n_faces,
+                 "volume_mm3": _signed_volume(lm.mesh), "mask_sigma_mm": lm.sigma_mm, "mask_level": lm.level}
+        res = finish_mesh(lm.mesh, [stage], opts, target=tgt, iso=lm.level, inside="above",
+                          voxel_volume_mm3=lm.voxel_volume_mm3, normals_field=None, label_map=True)
+        res.report["voxel_count"] = int(lm.voxel_count)
+        results.append(res)
+    return results
+
+
+def _signed_volume(mesh: Mesh) -> float:
+    from .stages.measure import signed_volume
+
+    return signed_volume(mesh.vertices, mesh.faces)
+
+
+def finish_mesh(raw: Mesh, stages: list[dict], opts: ExtractOptions, *, target: Target, iso: float, inside: str,
+                voxel_volume_mm3: float | None, normals_field: Volume | None, label_map: bool = False) -> Result:
+    """Post-process an extracted surface, then validate, measure and build its report entry."""
+    from .check import check_mesh
+    from .stages.measure import measure
+
+    mesh, post, warnings = process_mesh(raw, opts, label_map=label_map)
+    stages = stages + post
+    shown = target.label if target.label is not None else target.report_label
+    mesh = mesh.copy_with(label=shown, name=target.name, color=target.color)
+    if opts.normals == "gradient" and normals_field is not None:
+        from .stages.normals import gradient_normals
+
+        mesh.normals = gradient_normals(mesh, normals_field, inside=inside)
+    elif opts.normals != "none":
+        from .stages.normals import mesh_normals
+
+        mesh.normals = mesh_normals(mesh)
     t0 = time.perf_counter()
     rep = measure(mesh)
-    from .check import check_mesh
-
     chk = check_mesh(mesh)
     rep["print_ready"] = chk.print_ready
     rep["problems"] = list(chk.problems)
@@ -175,14 +218,11 @@ def mesh_one(target: Target, opts: ExtractOptions) -> Result:
     else:
         rep["max_deviation_mm"] = rep["mean_deviation_mm"] = 0.0 if not post else None
     rep["raw_volume_mm3"] = stages[[s["name"] for s in stages].index("extract")]["volume_mm3"]
-    rep["voxel_volume_mm3"] = None if voxels is None else voxels * vol.voxel_volume_mm3
-    if opts.hollow_mm:
-        rep["material_volume_mm3"] = rep["volume_mm3"]
+    rep["voxel_volume_mm3"] = voxel_volume_mm3
     rep["iso"] = iso
     rep["inside"] = inside
     rep["stages"] = stages
     rep["warnings"] = warnings
-    shown = target.label if target.label is not None else target.report_label
     if shown is not None or target.name is not None:
         rep = {"label": shown, "name": target.name, **rep}
     return Result(mesh=mesh, report=rep, raw=raw)
