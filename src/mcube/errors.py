@@ -75,6 +75,29 @@ class Interrupted(McubeError):
     exit_code = 130
 
 
+def bug_summary(exc: BaseException) -> str:
+    """One identifier-free line for an unexpected exception: ``"ValueError in mcube/io/nifti.py:212"``.
+
+    The exception's own message is left out (except for import errors, which
+    name modules): third-party messages can quote raw header values - pydicom
+    prints element bytes - and this line goes to stderr and batch manifests.
+    ``--debug`` shows the message and the traceback.
+    """
+    import traceback
+
+    frames = traceback.extract_tb(exc.__traceback__)
+    where = ""
+    for fr in reversed(frames):
+        name = fr.filename.replace("\\", "/")
+        if "/mcube/" in name:
+            where = f" in mcube/{name.rsplit('/mcube/', 1)[1]}:{fr.lineno}"
+            break
+    if not where and frames:
+        where = f" in {frames[-1].filename.replace(chr(92), '/').rsplit('/', 1)[-1]}:{frames[-1].lineno}"
+    detail = f" ({str(exc).splitlines()[0][:160]})" if isinstance(exc, ImportError) and str(exc) else ""
+    return f"{type(exc).__name__}{where}{detail}"
+
+
 EXIT_CODES = {
     0: "success",
     1: "other mcube error",

@@ -52,8 +52,11 @@ def _is_4d(path: Path) -> bool:
     if name.endswith((".nii", ".nii.gz")):
         import nibabel as nib
 
+        from .io.nifti import quiet_nibabel
+
         try:
-            return len(nib.load(str(path)).shape) == 4
+            with quiet_nibabel():
+                return len(nib.load(str(path)).shape) == 4
         except Exception:
             return False
     return False

@@ -563,9 +563,11 @@ def _select_series(scan: DicomScan, path: Path, series_uid: str | None) -> tuple
     else:
         chosen = scan.series[0]
         if len(scan.series) > 1:
+            others = ", ".join(f"{s.series_uid} ({s.n_slices} slices, {s.modality})" for s in scan.series[1:6])
+            more = f" and {len(scan.series) - 6} more" if len(scan.series) > 6 else ""
             warnings.append(
                 f"{len(scan.series)} image series found; using the largest ({chosen.n_slices} slices, "
-                f"{chosen.modality}, {chosen.series_uid}); pick another with --series UID"
+                f"{chosen.modality}, {chosen.series_uid}); others: {others}{more}; pick another with --series UID"
             )
     return chosen, warnings
 
@@ -709,7 +711,10 @@ def _meta(chosen, scan, plan, frames, data, warnings, n_corrupt) -> dict:
 
 
 _PHI_TAGS = ["PatientName", "PatientID", "PatientBirthDate", "PatientSex", "AccessionNumber",
-             "InstitutionName", "ReferringPhysicianName", "StudyDate", "StudyDescription"]
+             "InstitutionName", "ReferringPhysicianName", "StudyDate", "StudyDescription",
+             # Also identifying (DICOM PS3.15 basic profile), shown so users can check an anonymiser:
+             "OtherPatientIDs", "StudyID", "OperatorsName", "PerformingPhysicianName", "InstitutionAddress",
+             "InstitutionalDepartmentName", "StationName", "PatientAddress"]
 
 
 def _orientation_label(affine: np.ndarray) -> str:
@@ -728,8 +733,9 @@ def describe_series(path: str | os.PathLike, show_phi: bool = False, *, series_u
     path : path
         Folder or file.
     show_phi : bool
-        Include patient identifiers (name, ID, birth date, accession,
-        institution, referring physician, study date) under "patient".
+        Include patient identifiers (name, IDs, birth date, accession,
+        study ID and date, institution and its address, department, station,
+        referring/performing physician and operator names) under "patient".
     series_uid : str, optional
         Series to load for geometry and value range (default: the largest).
 

@@ -170,11 +170,14 @@ def _open(path: str | Path):
     segs = _segments(ds)
     try:
         seg = hd.seg.Segmentation.from_dataset(ds, copy=False)
-    except (ValueError, AttributeError, KeyError, TypeError) as exc:
+        # Enumerated values are checked on access: a garbled one raises ValueError here.
+        system = getattr(seg, "coordinate_system", None)
+        system = None if system is None else str(system.value)
+        seg_type = str(seg.segmentation_type.value)
+    except Exception as exc:  # noqa: BLE001 - highdicom raises IndexError, ValueError... on malformed objects
         raise InputFormatError(f"{path} is a malformed DICOM SEG: {_first_line(exc)}") from None
-    if getattr(seg, "coordinate_system", None) is not None and str(seg.coordinate_system.value) != "PATIENT":
+    if system is not None and system != "PATIENT":
         raise InputFormatError(f"{path} is a slide-microscopy SEG (no patient coordinates); only volume SEGs are supported")
-    seg_type = str(seg.segmentation_type.value)
     meta = {
         "source": "dicom-seg",
         "modality": "SEG",

@@ -131,7 +131,14 @@ def _native_stderr() -> Iterator[list[str]]:
     exception; uncaptured, a CLI error became five lines. The captured text
     (one string, appended on exit) gives the reason instead.
     """
+    import threading
+
     captured: list[str] = []
+    if threading.current_thread() is not threading.main_thread():
+        # fd 2 is process-wide: swapping it from two threads at once could leave
+        # it pointing at a deleted file. Worker threads (Dask) read uncaptured.
+        yield captured
+        return
     try:
         sys.stderr.flush()
         saved = os.dup(2)

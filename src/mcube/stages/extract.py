@@ -163,7 +163,7 @@ def extract_surface(
         mask = data == label
         if not mask.any():
             present = np.unique(data[data != 0])[:20] if data.size < 50_000_000 else "…"
-            raise EmptyResultError(f"label {label} is not present; labels found: {_fmt_labels(present)}")
+            raise EmptyResultError(f"label {label} is not present; labels found: {_fmt_labels(present)}; pick one of those")
         vol = volume.with_data(mask.view(np.uint8), kind="mask")
         mesh = extract_surface(vol, 0.5, inside="above", engine=engine)
         mesh.label = label
@@ -184,9 +184,14 @@ def extract_surface(
     vmin, vmax = data.min(), data.max()
     level = tie_free_level(data, iso, inside)
     if (inside == "above" and not vmax > level) or (inside == "below" and not vmin < level):
+        if vmin == vmax:
+            todo = f"every voxel is {_fmt(vmin)}" + (" (an empty mask)" if volume.kind == "mask" else "") \
+                + "; check that this is the right file"
+        else:
+            todo = "pick an --iso inside that range"
         raise EmptyResultError(
             f"no surface at iso {iso:g} ({'inside above' if inside == 'above' else 'inside below'}); "
-            f"values span {_fmt(vmin)}…{_fmt(vmax)}"
+            f"values span {_fmt(vmin)}…{_fmt(vmax)}; {todo}"
         )
     box = _bbox(_inside_mask(data, level, inside))
     assert box is not None  # guaranteed by the range check above
