@@ -74,12 +74,18 @@ def inside_voxel_count(volume: Volume, iso: float, inside: str, label: int | Non
     return int(np.count_nonzero(volume.data > level if inside == "above" else volume.data < level))
 
 
-def process_mesh(mesh: Mesh, opts: ExtractOptions, *, label_map: bool = False) -> tuple[Mesh, list[dict], list[str]]:
-    """Run cleanup, smoothing and decimation on an extracted surface."""
+def process_mesh(mesh: Mesh, opts: ExtractOptions, *, label_map: bool = False
+                 ) -> tuple[Mesh, list[dict], list[str], Mesh]:
+    """Run cleanup, smoothing and decimation on an extracted surface.
+
+    Returns the final mesh, stage records, warnings, and the reference the
+    deviation is measured against: the surface after cleanup (components the
+    user asked to drop are not a deviation), before smoothing.
+    """
     stages: list[dict] = []
     warnings: list[str] = []
     if opts.raw:
-        return mesh, stages, warnings
+        return mesh, stages, warnings, mesh
     if opts.keep_largest or opts.min_volume_mm3 > 0:
         from .stages.clean import remove_components
 
@@ -90,6 +96,7 @@ def process_mesh(mesh: Mesh, opts: ExtractOptions, *, label_map: bool = False) -
             raise EmptyResultError(
                 f"no component is larger than --min-volume {opts.min_volume_mm3:g} mm³; lower it"
             )
+    reference = mesh
     iterations = opts.smooth_iterations(label_map)
     if iterations > 0:
         from .stages.smooth import taubin
@@ -110,7 +117,7 @@ def process_mesh(mesh: Mesh, opts: ExtractOptions, *, label_map: bool = False) -
         mesh, dec_warn = _unpack_decimation(out)
         warnings += dec_warn
         stages.append(stage_record("decimate", t0, mesh))
-    return mesh, stages, warnings
+    return mesh, stages, warnings, reference
 
 
 def _unpack_decimation(out) -> tuple[Mesh, list[str]]:
@@ -187,7 +194,7 @@ def finish_mesh(raw: Mesh, stages: list[dict], opts: ExtractOptions, *, target: 
     from .check import check_mesh
     from .stages.measure import measure
 
-    mesh, post, warnings = process_mesh(raw, opts, label_map=label_map)
+    mesh, post, warnings, reference = process_mesh(raw, opts, label_map=label_map)
     stages = stages + post
     shown = target.label if target.label is not None else target.report_label
     mesh = mesh.copy_with(label=shown, name=target.name, color=target.color)
@@ -200,18 +207,18 @@ def finish_mesh(raw: Mesh, stages: list[dict], opts: ExtractOptions, *, target: 
 
         mesh.normals = mesh_normals(mesh)
     t0 = time.perf_counter()
-    rep = measure(mesh)
     chk = check_mesh(mesh)
+    rep = measure(mesh, chk)
     rep["print_ready"] = chk.print_ready
     rep["problems"] = list(chk.problems)
     rep["self_intersections"] = getattr(chk, "self_intersections", None)
     stages.append({"name": "validate", "seconds": round(time.perf_counter() - t0, 4), "faces": mesh.n_faces,
                    "volume_mm3": rep["volume_mm3"]})
-    if opts.deviation and post:
+    if opts.deviation and reference is not mesh:
         from .stages.deviation import surface_deviation
 
         t0 = time.perf_counter()
-        dmax, dmean = surface_deviation(mesh, raw)
+        dmax, dmean = surface_deviation(mesh, reference)
         rep["max_deviation_mm"], rep["mean_deviation_mm"] = float(dmax), float(dmean)
         stages.append({"name": "deviation", "seconds": round(time.perf_counter() - t0, 4),
                        "faces": mesh.n_faces, "volume_mm3": rep["volume_mm3"]})

@@ -39,26 +39,33 @@ def centroid(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return o + (vol6[:, None] * (a + b + c)).sum(axis=0) / (4.0 * vol6.sum())
 
 
-def measure(mesh: Mesh) -> dict:
-    """Headline figures for the report; see README "Report keys"."""
-    from ..topology import edge_stats, face_components, nonmanifold_vertices
+def measure(mesh: Mesh, check=None) -> dict:
+    """Headline figures for the report; see README "Report keys".
 
+    Topology (watertight, manifold, components) comes from ``check`` - a
+    :class:`mcube.check.CheckResult` of this mesh - when given, so the final
+    mesh is analysed once, not twice; otherwise it is computed here.
+    """
+    if check is None:
+        from ..check import check_mesh
+
+        check = check_mesh(mesh, intersections=False)
     v, f = mesh.vertices, mesh.faces
-    es = edge_stats(f, mesh.n_vertices)
-    ncomp = face_components(f, mesh.n_vertices)[0]
-    nm_v = nonmanifold_vertices(f, mesh.n_vertices) if f.size else 0
     vol = signed_volume(v, f)
+    watertight = check.boundary_edges == 0 and check.nonmanifold_edges == 0 and f.size > 0
     return {
         "volume_mm3": vol,
         "volume_ml": vol / 1000.0,
         "surface_area_mm2": surface_area(v, f),
         "faces": mesh.n_faces,
         "vertices": mesh.n_vertices,
-        "components": ncomp,
-        "watertight": bool(es.closed and es.edge_manifold and f.size > 0),
-        "manifold": bool(es.edge_manifold and es.oriented and nm_v == 0 and f.size > 0),
-        "boundary_edges": es.boundary_edges,
-        "nonmanifold_edges": es.nonmanifold_edges,
-        "nonmanifold_vertices": nm_v,
+        "components": int(check.shells),
+        "cavities": int(check.cavities),
+        "watertight": bool(watertight),
+        "manifold": bool(watertight and check.nonmanifold_vertices == 0 and check.misoriented_edges == 0
+                         and check.inconsistent_faces == 0),
+        "boundary_edges": int(check.boundary_edges),
+        "nonmanifold_edges": int(check.nonmanifold_edges),
+        "nonmanifold_vertices": int(check.nonmanifold_vertices),
         "bbox_mm": [v.min(axis=0).tolist(), v.max(axis=0).tolist()] if v.size else None,
     }

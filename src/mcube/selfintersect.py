@@ -1,0 +1,790 @@
+"""Triangle-triangle self-intersection detection for print-readiness checks.
+
+manifold3d (checked, v3) exposes no self-intersection query (only ``status``
+of an input mesh and ``min_gap`` between two solids), so this module does it
+itself: a bounding volume hierarchy over triangle boxes as the broad phase,
+and orientation-predicate tests as the narrow phase, both compiled with numba
+(cached on disk; this module is imported only when a mesh is checked, so
+``mcube --help`` never pays for numba).
+
+What counts as an intersection
+------------------------------
+* Faces sharing no vertex: any contact of the closed triangles (crossing,
+  touching, coplanar overlap).
+* Faces sharing one vertex ``v``: any common point other than ``v`` (one
+  pierces the other, or coplanar wedges overlap). Reduced exactly to "the edge
+  opposite ``v`` in one face meets the other face".
+* Faces sharing an edge: non-coplanar faces can only meet along that edge, so
+  only a coplanar fold-over (both third vertices on the same side) counts.
+* Faces sharing all three vertices are duplicates (``check`` reports them
+  separately) and degenerate faces are skipped: both have no usable plane.
+* Vertices at identical positions count as one vertex (welding, as slicers
+  do), so an unwelded triangle soup is not reported as touching itself
+  everywhere. Two faces that coincide only after welding are therefore
+  duplicates, not intersections: :func:`mcube.check.check_mesh` welds first
+  and reports them as duplicated faces.
+
+Precision
+---------
+Everything is float64 on differences of the input coordinates, with two
+tolerances relative to the pair's longest edge ``L``:
+
+* a vertex within ``1e-9 L`` of a face's plane is *on* it. A segment with an
+  end on the plane is then decided in 2-D in the plane's projection, where a
+  point within ``1e-9 L`` of a line is on it and two segments each with both
+  ends on the other's line are collinear (decided by overlap): the 3-D line
+  test is degenerate for a segment lying nearly in the plane, and area-based
+  2-D tolerances gave inconsistent signs for nearly collinear edges
+  (measured: smoothed + decimated CT bones with long edges on one line to
+  1e-10 mm, 2.5 mm apart, gave false pairs before these rules);
+* a segment whose ends are strictly on opposite sides crosses the plane at an
+  angle of at least ~``1e-9``, where the three line-through-face orientations
+  are well conditioned; their signs use Shewchuk's static error bound
+  (``orient3d`` errboundA), so a sign outside it is exact for the given
+  floats and one inside counts as zero (contact).
+
+So contacts closer than about ``1e-9 L`` may be reported as intersections,
+and crossings deeper than that are found; it is not exact-arithmetic robust in
+between. Tested against a linear-programming reference on random pairs.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+#: Triangles per BVH leaf.
+LEAF = 4
+#: A vertex within this fraction of the pair's longest edge from a face's plane
+#: is on the plane (below it, 3-D orientation tests are ill-conditioned); in
+#: 2-D, a point that close to a line is on the line.
+_REL_TOL = 1e-9
+# Shewchuk's o3derrboundA = (7 + 56 eps) eps, eps = 2^-53, rounded up.
+_O3D_ERR = 7.771561172376103e-16 * 1.0000001
+
+
+def canonical_vertex_ids(vertices: np.ndarray) -> np.ndarray:
+    """Map each vertex to the smallest index of a vertex at the identical position.
+
+    Rows are grouped by a 64-bit hash of their bit patterns (one argsort, 10x
+    faster than a 3-key lexsort) and then compared exactly, so a hash
+    collision can only fail to merge two coincident vertices, never merge
+    two distinct ones.
+    """
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    n = v.shape[0]
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    bits = (v + 0.0).view(np.uint64)  # + 0.0 turns -0.0 into 0.0
+    h = (bits[:, 0] * np.uint64(0x9E3779B97F4A7C15)) ^ (bits[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F))
+    h ^= bits[:, 2] * np.uint64(0x165667B19E3779F9)
+    order = np.argsort(h, kind="stable")
+    vs = v[order]
+    same = np.all(vs[1:] == vs[:-1], axis=1)
+    if not same.any():
+        return np.arange(n, dtype=np.int64)
+    new = np.r_[True, ~same]
+    group = np.cumsum(new) - 1
+    # The representative of a group: its smallest original index (stable sort: the first).
+    rep = order[np.flatnonzero(new)]
+    out = np.empty(n, dtype=np.int64)
+    out[order] = rep[group]
+    return out
+
+
+@njit(cache=True)
+def _boxes_and_centroids(V, F):
+    m = F.shape[0]
+    lo = np.empty((m, 3))
+    hi = np.empty((m, 3))
+    cen = np.empty((m, 3))
+    for t in range(m):
+        for k in range(3):
+            a = V[F[t, 0], k]
+            b = V[F[t, 1], k]
+            c = V[F[t, 2], k]
+            lo[t, k] = min(a, min(b, c))
+            hi[t, k] = max(a, max(b, c))
+            cen[t, k] = (a + b + c) / 3.0
+    return lo, hi, cen
+
+
+@njit(cache=True)
+def _select(idx, key, s, e, k):
+    """Reorder idx[s:e] so its k smallest keys come first (Hoare quickselect, median-of-3)."""
+    lo = s
+    hi = e - 1
+    target = s + k
+    while hi > lo:
+        mid = (lo + hi) // 2
+        a, b, c = key[idx[lo]], key[idx[mid]], key[idx[hi]]
+        pivot = max(min(a, b), min(max(a, b), c))
+        i = lo
+        j = hi
+        while i <= j:
+            while key[idx[i]] < pivot:
+                i += 1
+            while key[idx[j]] > pivot:
+                j -= 1
+            if i <= j:
+                tmp = idx[i]
+                idx[i] = idx[j]
+                idx[j] = tmp
+                i += 1
+                j -= 1
+        if target <= j:
+            hi = j
+        elif target >= i:
+            lo = i
+        else:
+            break
+
+
+@njit(cache=True, parallel=True)
+def _kd_order(cen, logp):
+    """Order triangles by recursive median splits along the widest centroid extent.
+
+    Node ranges of the implicit complete tree (capacity P*LEAF slots, halved
+    at each level) are filled left first, so real triangles stay contiguous
+    and every node is a kd-tree cell: tight boxes. (A Morton order split at
+    index medians gave leaf boxes up to 155 mm wide on a 187 mm mesh and 725
+    node visits per nearest-point query.)
+    """
+    m = cen.shape[0]
+    idx = np.arange(m)
+    key = np.empty(m)
+    starts = np.zeros(1, dtype=np.int64)
+    ends = np.full(1, m, dtype=np.int64)
+    cap = (1 << logp) * LEAF
+    while cap > LEAF:
+        half = cap // 2
+        n = starts.shape[0]
+        ns = np.empty(2 * n, dtype=np.int64)
+        ne = np.empty(2 * n, dtype=np.int64)
+        for r in prange(n):  # cells of one level are disjoint ranges
+            s = starts[r]
+            e = ends[r]
+            k = min(e - s, half)
+            if k < e - s:
+                # Widest axis of the centroids in this cell (one pass).
+                x0 = y0 = z0 = np.inf
+                x1 = y1 = z1 = -np.inf
+                for i in range(s, e):
+                    t = idx[i]
+                    x0 = min(x0, cen[t, 0])
+                    x1 = max(x1, cen[t, 0])
+                    y0 = min(y0, cen[t, 1])
+                    y1 = max(y1, cen[t, 1])
+                    z0 = min(z0, cen[t, 2])
+                    z1 = max(z1, cen[t, 2])
+                ax = 0
+                if y1 - y0 > x1 - x0 and y1 - y0 >= z1 - z0:
+                    ax = 1
+                elif z1 - z0 > x1 - x0 and z1 - z0 > y1 - y0:
+                    ax = 2
+                for i in range(s, e):
+                    key[idx[i]] = cen[idx[i], ax]
+                _select(idx, key, s, e, k)
+            ns[2 * r] = s
+            ne[2 * r] = s + k
+            ns[2 * r + 1] = s + k
+            ne[2 * r + 1] = e
+        starts = ns
+        ends = ne
+        cap = half
+    return idx
+
+
+@njit(cache=True)
+def _build_nodes(lo, hi, F, order, logp):
+    """Sorted faces, interleaved (lo, hi) boxes and node boxes of the implicit complete tree."""
+    m = order.shape[0]
+    p = 1 << logp
+    fs = np.empty((m, 3), dtype=np.int64)
+    tb = np.empty((m, 6))
+    for i in range(m):
+        t = order[i]
+        for k in range(3):
+            fs[i, k] = F[t, k]
+            tb[i, k] = lo[t, k]
+            tb[i, k + 3] = hi[t, k]
+    nb = np.empty((2 * p, 6))
+    nb[:, :3] = np.inf
+    nb[:, 3:] = -np.inf
+    for i in range(m):
+        n = p + i // LEAF
+        for k in range(3):
+            nb[n, k] = min(nb[n, k], tb[i, k])
+            nb[n, k + 3] = max(nb[n, k + 3], tb[i, k + 3])
+    for n in range(p - 1, 0, -1):
+        for k in range(3):
+            nb[n, k] = min(nb[2 * n, k], nb[2 * n + 1, k])
+            nb[n, k + 3] = max(nb[2 * n, k + 3], nb[2 * n + 1, k + 3])
+    return fs, tb, nb
+
+
+class TriangleBVH:
+    """A bounding volume hierarchy over triangles, shared by the geometry kernels.
+
+    Triangles are ordered by recursive median splits of their centroids (a
+    kd-tree whose cells are the nodes) and grouped ``LEAF`` at a time; the tree
+    is the implicit complete binary tree over the leaves (node ``k`` has
+    children ``2k`` and ``2k+1``, leaves are ``P..2P-1``), with boxes computed
+    bottom-up. Empty leaves carry an inverted box that overlaps nothing.
+
+    Attributes
+    ----------
+    order : ndarray (M,)
+        Sorted position -> original face index.
+    faces : ndarray (M, 3)
+        Faces in sorted order.
+    tri_box : ndarray (M, 6)
+        Per-triangle boxes ``(xmin, ymin, zmin, xmax, ymax, zmax)``, sorted order.
+    node_box : ndarray (2P, 6)
+        Node boxes (index 0 unused). Interleaved boxes and branch-free overlap
+        tests measured 8x faster than separate lo/hi arrays.
+    log2_leaves : int
+        ``log2(P)``.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        v = np.ascontiguousarray(vertices, dtype=np.float64).reshape(-1, 3)
+        f = _checked_faces(faces, v.shape[0])
+        lo, hi, cen = _boxes_and_centroids(v, f)
+        n_leaves = max(1, -(-f.shape[0] // LEAF))
+        self.log2_leaves = int(n_leaves - 1).bit_length()
+        # Non-finite centroids would break the selection's comparisons.
+        self.order = _kd_order(np.nan_to_num(cen, nan=0.0, posinf=0.0, neginf=0.0), self.log2_leaves)
+        self.faces, self.tri_box, self.node_box = _build_nodes(lo, hi, f, self.order, self.log2_leaves)
+        self.vertices = v
+
+
+# --------------------------------------------------------------------------
+# numba kernels (compiled on first use, cached on disk)
+# --------------------------------------------------------------------------
+
+
+@njit(cache=True, inline="always")
+def sgn(x, tol):
+    if x > tol:
+        return 1
+    if x < -tol:
+        return -1
+    return 0
+
+
+@njit(cache=True)
+def orient3d(V, a, b, c, d):
+    # Sign of det[a-d, b-d, c-d] with Shewchuk's static filter; 0 = uncertain/zero.
+    adx = V[a, 0] - V[d, 0]
+    ady = V[a, 1] - V[d, 1]
+    adz = V[a, 2] - V[d, 2]
+    bdx = V[b, 0] - V[d, 0]
+    bdy = V[b, 1] - V[d, 1]
+    bdz = V[b, 2] - V[d, 2]
+    cdx = V[c, 0] - V[d, 0]
+    cdy = V[c, 1] - V[d, 1]
+    cdz = V[c, 2] - V[d, 2]
+    bc = bdx * cdy - cdx * bdy
+    ca = cdx * ady - adx * cdy
+    ab = adx * bdy - bdx * ady
+    det = adz * bc + bdz * ca + cdz * ab
+    perm = ((abs(bdx * cdy) + abs(cdx * bdy)) * abs(adz)
+            + (abs(cdx * ady) + abs(adx * cdy)) * abs(bdz)
+            + (abs(adx * bdy) + abs(bdx * ady)) * abs(cdz))
+    return sgn(det, _O3D_ERR * perm)
+
+
+@njit(cache=True)
+def normal(V, t0, t1, t2):
+    ux = V[t1, 0] - V[t0, 0]
+    uy = V[t1, 1] - V[t0, 1]
+    uz = V[t1, 2] - V[t0, 2]
+    wx = V[t2, 0] - V[t0, 0]
+    wy = V[t2, 1] - V[t0, 1]
+    wz = V[t2, 2] - V[t0, 2]
+    nx = uy * wz - uz * wy
+    ny = uz * wx - ux * wz
+    nz = ux * wy - uy * wx
+    return nx, ny, nz, np.sqrt(nx * nx + ny * ny + nz * nz)
+
+
+@njit(cache=True)
+def drop_axis(nx, ny, nz):
+    ax, ay, az = abs(nx), abs(ny), abs(nz)
+    if ax >= ay and ax >= az:
+        return 0
+    if ay >= az:
+        return 1
+    return 2
+
+
+@njit(cache=True)
+def o2d(V, ax, a, b, c, tol):
+    # Side of c w.r.t. line ab in the plane dropping axis `ax`; 0 when c is
+    # within distance tol of the line. A distance (not an area) tolerance
+    # keeps the signs of nearly collinear segments mutually consistent.
+    i = 1 if ax == 0 else 0
+    j = 1 if ax == 2 else 2
+    ux = V[b, i] - V[a, i]
+    uy = V[b, j] - V[a, j]
+    v = ux * (V[c, j] - V[a, j]) - uy * (V[c, i] - V[a, i])
+    return sgn(v, tol * np.sqrt(ux * ux + uy * uy))
+
+
+@njit(cache=True)
+def seg_seg_2d(V, ax, a, b, c, d, tol):
+    s1 = o2d(V, ax, a, b, c, tol)
+    s2 = o2d(V, ax, a, b, d, tol)
+    if s1 * s2 > 0:
+        return False
+    s3 = o2d(V, ax, c, d, a, tol)
+    s4 = o2d(V, ax, c, d, b, tol)
+    if s3 * s4 > 0:
+        return False
+    if (s1 == 0 and s2 == 0) or (s3 == 0 and s4 == 0):
+        # (Nearly) collinear - one segment has both ends on the other's line.
+        # With tolerances the four signs need not agree then, so decide by the
+        # overlap of the projections on the longest axis.
+        k = 0
+        best = -1.0
+        for q in range(3):
+            if q == ax:
+                continue
+            e = abs(V[b, q] - V[a, q]) + abs(V[d, q] - V[c, q])
+            if e > best:
+                best = e
+                k = q
+        lo1 = min(V[a, k], V[b, k])
+        hi1 = max(V[a, k], V[b, k])
+        lo2 = min(V[c, k], V[d, k])
+        hi2 = max(V[c, k], V[d, k])
+        return lo1 <= hi2 and lo2 <= hi1
+    return True
+
+
+@njit(cache=True)
+def point_in_tri_2d(V, ax, p, t0, t1, t2, tol):
+    s0 = o2d(V, ax, t0, t1, p, tol)
+    s1 = o2d(V, ax, t1, t2, p, tol)
+    s2 = o2d(V, ax, t2, t0, p, tol)
+    has_pos = s0 > 0 or s1 > 0 or s2 > 0
+    has_neg = s0 < 0 or s1 < 0 or s2 < 0
+    return not (has_pos and has_neg)
+
+
+@njit(cache=True, inline="always")
+def _dist(V, p, T, t, NRM):
+    # Signed distance of vertex p from the plane of face t (unit normal NRM[t]).
+    t0 = T[t, 0]
+    return ((V[p, 0] - V[t0, 0]) * NRM[t, 0] + (V[p, 1] - V[t0, 1]) * NRM[t, 1]
+            + (V[p, 2] - V[t0, 2]) * NRM[t, 2])
+
+
+@njit(cache=True, inline="always")
+def _one_side(d0, d1, d2, tol):
+    return ((d0 > tol) & (d1 > tol) & (d2 > tol)) | ((d0 < -tol) & (d1 < -tol) & (d2 < -tol))
+
+
+@njit(cache=True)
+def _seg_tri_2d(V, p, q, p_on, q_on, T, t, NRM, tol):
+    """Segment pq against face t in its plane's projection: both ends on the
+    plane (coplanar segment), or just one (the segment meets the plane there)."""
+    t0 = T[t, 0]
+    t1 = T[t, 1]
+    t2 = T[t, 2]
+    ax = drop_axis(NRM[t, 0], NRM[t, 1], NRM[t, 2])
+    if p_on and point_in_tri_2d(V, ax, p, t0, t1, t2, tol):
+        return True
+    if q_on and point_in_tri_2d(V, ax, q, t0, t1, t2, tol):
+        return True
+    if not (p_on and q_on):
+        return False
+    return (seg_seg_2d(V, ax, p, q, t0, t1, tol) or seg_seg_2d(V, ax, p, q, t1, t2, tol)
+            or seg_seg_2d(V, ax, p, q, t2, t0, tol))
+
+
+@njit(cache=True, inline="always")
+def _seg_tri(V, p, q, dp, dq, T, t, NRM, tol):
+    """Closed segment pq against closed face t; dp, dq: signed distances of p, q from its plane."""
+    sp = sgn(dp, tol)
+    sq = sgn(dq, tol)
+    if sp * sq > 0:
+        return False
+    if sp == 0 or sq == 0:
+        # In the plane, or touching it at one end: decided in 2-D. (The 3-D line
+        # test is degenerate for a segment lying nearly in the plane, e.g.
+        # collinear with one of the face's edges.)
+        return _seg_tri_2d(V, p, q, sp == 0, sq == 0, T, t, NRM, tol)
+    # The segment crosses the plane at an angle: does the line pass through the face?
+    t0 = T[t, 0]
+    t1 = T[t, 1]
+    t2 = T[t, 2]
+    o1 = orient3d(V, p, q, t0, t1)
+    o2 = orient3d(V, p, q, t1, t2)
+    if o1 * o2 < 0:
+        return False
+    o3 = orient3d(V, p, q, t2, t0)
+    has_pos = o1 > 0 or o2 > 0 or o3 > 0
+    has_neg = o1 < 0 or o2 < 0 or o3 < 0
+    return not (has_pos and has_neg)
+
+
+@njit(cache=True)
+def seg_tri(V, p, q, T, t, NRM, tol):
+    """Closed segment pq (vertex ids) against closed face t (row of T, unit normal NRM[t])."""
+    return _seg_tri(V, p, q, _dist(V, p, T, t, NRM), _dist(V, q, T, t, NRM), T, t, NRM, tol)
+
+
+@njit(cache=True)
+def _edges_meet(V, T, f, g, NRM, tol):
+    """Does any edge of f meet face g, or any edge of g meet face f?"""
+    for i in range(3):
+        if seg_tri(V, T[f, i], T[f, (i + 1) % 3], T, g, NRM, tol):
+            return True
+    for i in range(3):
+        if seg_tri(V, T[g, i], T[g, (i + 1) % 3], T, f, NRM, tol):
+            return True
+    return False
+
+
+@njit(cache=True)
+def face_geometry(V, F):
+    """Per-face unit normal and doubled area ``(nx, ny, nz, |n|)``; plane tolerance ``1e-9 x`` longest edge."""
+    m = F.shape[0]
+    nrm = np.empty((m, 4))
+    tol = np.empty(m)
+    for t in range(m):
+        a = F[t, 0]
+        b = F[t, 1]
+        c = F[t, 2]
+        nx, ny, nz, nlen = normal(V, a, b, c)
+        inv = 1.0 / nlen if nlen > 0 else 0.0
+        nrm[t, 0] = nx * inv
+        nrm[t, 1] = ny * inv
+        nrm[t, 2] = nz * inv
+        nrm[t, 3] = nlen
+        e = 0.0
+        for (x, y) in ((a, b), (b, c), (c, a)):
+            dx = V[x, 0] - V[y, 0]
+            dy = V[x, 1] - V[y, 1]
+            dz = V[x, 2] - V[y, 2]
+            e = max(e, dx * dx + dy * dy + dz * dz)
+        tol[t] = _REL_TOL * np.sqrt(e)
+    return nrm, tol
+
+
+def _shared_table() -> np.ndarray:
+    """For each 9-bit mask of vertex equalities (bit 3i+j: vertex i of f == vertex j of g):
+    (number shared, last shared i, last shared j, unshared i, unshared j).
+
+    Decoding the equality pattern by table instead of nested branches measured
+    3x faster on the adjacent pairs that dominate a closed mesh.
+    """
+    lut = np.full((512, 5), -1, dtype=np.int64)
+    for mask in range(512):
+        bits = [[(mask >> (3 * i + j)) & 1 for j in range(3)] for i in range(3)]
+        lut[mask, 0] = sum(map(sum, bits))
+        for i in range(3):
+            for j in range(3):
+                if bits[i][j]:
+                    lut[mask, 1], lut[mask, 2] = i, j
+        free_i = [i for i in range(3) if not any(bits[i])]
+        free_j = [j for j in range(3) if not any(bits[i][j] for i in range(3))]
+        if free_i:
+            lut[mask, 3] = free_i[0]
+        if free_j:
+            lut[mask, 4] = free_j[0]
+    return lut
+
+
+_SHARED = _shared_table()
+
+
+@njit(cache=True, inline="always")
+def tri_tri(V, T, CT, NRM, TOL, f, g):
+    """Intersection test for faces f and g (rows of T; CT holds canonical ids), see module docs."""
+    mask = 0
+    for i in range(3):
+        for j in range(3):
+            mask |= (CT[f, i] == CT[g, j]) << (3 * i + j)
+    shared = _SHARED[mask, 0]
+    tol = max(TOL[f], TOL[g])
+    if shared == 1:
+        # One vertex v in common: a common point other than v exists iff the edge
+        # opposite v in one face meets the other face.
+        sf = _SHARED[mask, 1]
+        sg = _SHARED[mask, 2]
+        a = T[f, (sf + 1) % 3]
+        b = T[f, (sf + 2) % 3]
+        c = T[g, (sg + 1) % 3]
+        d = T[g, (sg + 2) % 3]
+        da = _dist(V, a, T, g, NRM)
+        db = _dist(V, b, T, g, NRM)
+        dc = _dist(V, c, T, f, NRM)
+        dd = _dist(V, d, T, f, NRM)
+        return _seg_tri(V, a, b, da, db, T, g, NRM, tol) or _seg_tri(V, c, d, dc, dd, T, f, NRM, tol)
+    if shared == 2:
+        # Edge neighbours: non-coplanar faces meet only along the shared edge;
+        # a coplanar fold-over (third vertices on the same side) overlaps.
+        k = _SHARED[mask, 3]
+        d = T[g, _SHARED[mask, 4]]
+        if abs(_dist(V, d, T, f, NRM)) > tol:
+            return False
+        c = T[f, k]
+        a = T[f, (k + 1) % 3]
+        b = T[f, (k + 2) % 3]
+        ax = drop_axis(NRM[f, 0], NRM[f, 1], NRM[f, 2])
+        return o2d(V, ax, a, b, c, tol) * o2d(V, ax, a, b, d, tol) > 0
+    if shared >= 3:
+        return False
+    # Disjoint: quick rejection on each other's plane, then the six edges.
+    if _one_side(_dist(V, T[f, 0], T, g, NRM), _dist(V, T[f, 1], T, g, NRM), _dist(V, T[f, 2], T, g, NRM), tol):
+        return False
+    if _one_side(_dist(V, T[g, 0], T, f, NRM), _dist(V, T[g, 1], T, f, NRM), _dist(V, T[g, 2], T, f, NRM), tol):
+        return False
+    return _edges_meet(V, T, f, g, NRM, tol)
+
+
+@njit(cache=True, inline="always")
+def _overlap(A, i, B, j):
+    # Non-short-circuit '&': no unpredictable branches in the hottest test.
+    return ((A[i, 0] <= B[j, 3]) & (B[j, 0] <= A[i, 3]) & (A[i, 1] <= B[j, 4]) & (B[j, 1] <= A[i, 4])
+            & (A[i, 2] <= B[j, 5]) & (B[j, 2] <= A[i, 5]))
+
+
+@njit(cache=True)
+def _traverse(a0, b0, V, F, CF, NRM, TOL, skip, TB, NB, logp, out, n_out):
+    """Self-collision of the tree below the node pair (a0, b0); (a, a) means "within a".
+
+    Both nodes of a pair always sit at the same depth of the complete tree, so
+    they reach the leaves together. Returns the number of intersecting pairs.
+    The leaf test appears once, with the narrow phase inlined: calls between
+    jitted functions that take arrays cost more than the test itself.
+    """
+    p = 1 << logp
+    m = F.shape[0]
+    stack = np.empty((4 * (logp + 2), 2), dtype=np.int64)
+    stack[0, 0] = a0
+    stack[0, 1] = b0
+    top = 1
+    count = 0
+    while top > 0:
+        top -= 1
+        a = stack[top, 0]
+        b = stack[top, 1]
+        if a == b:
+            if a < p:
+                stack[top, 0] = 2 * a
+                stack[top, 1] = 2 * a
+                stack[top + 1, 0] = 2 * a + 1
+                stack[top + 1, 1] = 2 * a + 1
+                stack[top + 2, 0] = 2 * a
+                stack[top + 2, 1] = 2 * a + 1
+                top += 3
+                continue
+            if (a - p) * LEAF >= m:
+                continue
+        else:
+            if not _overlap(NB, a, NB, b):
+                continue
+            if a < p:
+                for ca in (2 * a, 2 * a + 1):
+                    for cb in (2 * b, 2 * b + 1):
+                        stack[top, 0] = ca
+                        stack[top, 1] = cb
+                        top += 1
+                continue
+        # Leaf pair (or one leaf with itself).
+        i0 = (a - p) * LEAF
+        i1 = min(i0 + LEAF, m)
+        j0 = (b - p) * LEAF
+        j1 = min(j0 + LEAF, m)
+        for i in range(i0, i1):
+            if skip[i] or (a != b and not _overlap(TB, i, NB, b)):
+                continue
+            for j in range(i + 1 if a == b else j0, j1):
+                if skip[j] or not _overlap(TB, i, TB, j):
+                    continue
+                if tri_tri(V, F, CF, NRM, TOL, i, j):
+                    if n_out + count < out.shape[0]:
+                        out[n_out + count, 0] = i
+                        out[n_out + count, 1] = j
+                    count += 1
+    return count
+
+
+@njit(cache=True)
+def _work_items(logp, depth):
+    """Node pairs (a, b) at `depth` whose traversals together cover the whole tree.
+
+    Self pairs of the 2^depth nodes plus the cross pairs of every ancestor's
+    two children, expanded down to `depth`; a parallel loop takes one each.
+    """
+    d = min(depth, logp)
+    items = [(1, 1)]
+    for _ in range(d):
+        nxt = []
+        for (a, b) in items:
+            if a == b:
+                nxt.append((2 * a, 2 * a))
+                nxt.append((2 * a + 1, 2 * a + 1))
+                nxt.append((2 * a, 2 * a + 1))
+            else:
+                for ca in (2 * a, 2 * a + 1):
+                    for cb in (2 * b, 2 * b + 1):
+                        nxt.append((ca, cb))
+        items = nxt
+    arr = np.empty((len(items), 2), dtype=np.int64)
+    for i in range(len(items)):
+        arr[i, 0] = items[i][0]
+        arr[i, 1] = items[i][1]
+    return arr
+
+
+@njit(cache=True, parallel=True)
+def _run(V, F, CF, NRM, TOL, skip, TB, NB, logp, items, offsets, out):
+    """Intersecting pairs per work item; with ``out`` sized to the total, item
+    ``w`` also writes its pairs at ``out[offsets[w]:]`` (disjoint regions, so
+    the second pass runs in parallel too). One function for both passes: numba
+    compiles the inlined narrow phase once, not once per caller."""
+    counts = np.zeros(items.shape[0], dtype=np.int64)
+    write = out.shape[0] > 0
+    for w in prange(items.shape[0]):
+        a = items[w, 0]
+        b = items[w, 1]
+        if a != b and not _overlap(NB, a, NB, b):
+            continue
+        counts[w] = _traverse(a, b, V, F, CF, NRM, TOL, skip, TB, NB, logp, out, offsets[w] if write else 0)
+    return counts
+
+
+@njit(cache=True)
+def _renumber(F, n_vertices):
+    """Vertex ids in order of first use by the (tree-ordered) faces, for memory locality."""
+    new = np.full(n_vertices, -1, dtype=np.int64)
+    nxt = 0
+    for t in range(F.shape[0]):
+        for k in range(3):
+            v = F[t, k]
+            if new[v] < 0:
+                new[v] = nxt
+                nxt += 1
+    for v in range(n_vertices):
+        if new[v] < 0:
+            new[v] = nxt
+            nxt += 1
+    return new
+
+
+def _checked_faces(faces, n_vertices: int) -> np.ndarray:
+    # The kernels do not bounds-check: a bad index must fail here, not crash.
+    f = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
+    if f.size and (f.min() < 0 or f.max() >= n_vertices):
+        raise ValueError(f"face indices must lie in [0, {n_vertices}); got {f.min()}..{f.max()}")
+    return f
+
+
+#: Depth of the node pairs handed to the parallel loop (a few thousand items).
+_WORK_DEPTH = 7
+
+
+class _Prepared:
+    """Everything the kernels need, in tree order with locality-ordered vertices."""
+
+    def __init__(self, vertices, faces, weld=True, bvh=None):
+        v = np.ascontiguousarray(vertices, dtype=np.float64).reshape(-1, 3)
+        f = _checked_faces(faces, v.shape[0])
+        if bvh is None:
+            bvh = TriangleBVH(v, f)
+        elif bvh.faces.shape != f.shape:
+            raise ValueError("bvh was built for other faces")
+        canon = canonical_vertex_ids(v) if weld else np.arange(v.shape[0], dtype=np.int64)
+        self.cf = np.ascontiguousarray(canon[bvh.faces])
+        new = _renumber(bvh.faces, v.shape[0])
+        self.v = np.empty_like(v)
+        self.v[new] = v
+        self.f = new[bvh.faces]
+        self.nrm, self.tol = face_geometry(self.v, self.f)
+        # Faces with no usable plane are skipped: repeated (canonical) index,
+        # non-finite coordinates, or the area criterion of topology.degenerate_faces.
+        finite = np.all(np.isfinite(v), axis=1)
+        scale = float(np.ptp(v[finite], axis=0).max()) if finite.any() else 0.0
+        cf = self.cf
+        self.skip = ((cf[:, 0] == cf[:, 1]) | (cf[:, 1] == cf[:, 2]) | (cf[:, 0] == cf[:, 2])
+                     | ~np.all(np.isfinite(bvh.tri_box), axis=1)
+                     | ~(self.nrm[:, 3] ** 2 > (1e-12 * scale * scale) ** 2))
+        self.bvh = bvh
+        self.items = _work_items(bvh.log2_leaves, _WORK_DEPTH)
+
+    def args(self):
+        b = self.bvh
+        return (self.v, self.f, self.cf, self.nrm, self.tol, self.skip, b.tri_box, b.node_box, b.log2_leaves)
+
+    def counts(self):
+        return _run(*self.args(), self.items, np.zeros(self.items.shape[0], dtype=np.int64),
+                    np.empty((0, 2), dtype=np.int64))
+
+    def pairs(self, counts):
+        """All pairs, in tree order (i, j), given the per-item counts of the first pass."""
+        offsets = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        out = np.empty((int(counts.sum()), 2), dtype=np.int64)
+        _run(*self.args(), self.items, offsets, out)
+        return out
+
+
+def count_self_intersections(vertices: np.ndarray, faces: np.ndarray, *, weld: bool = True,
+                             bvh: TriangleBVH | None = None) -> int:
+    """Number of intersecting face pairs (see :func:`self_intersections`), without listing them."""
+    if len(faces) < 2:
+        return 0
+    return int(_Prepared(vertices, faces, weld, bvh).counts().sum())
+
+
+def self_intersections(vertices: np.ndarray, faces: np.ndarray, max_pairs: int | None = None, *,
+                       weld: bool = True, bvh: TriangleBVH | None = None) -> np.ndarray:
+    """Pairs of faces that intersect each other.
+
+    Parameters
+    ----------
+    vertices : ndarray, shape (N, 3)
+        World coordinates (float64).
+    faces : ndarray, shape (M, 3)
+        Vertex indices.
+    max_pairs : int, optional
+        Return at most this many pairs (the first in sorted order; all by
+        default). Use :func:`count_self_intersections` for just the number.
+    weld : bool
+        Treat vertices at identical positions as one (default). ``False`` when
+        the caller has welded already (saves ~0.2 s per million vertices).
+    bvh : TriangleBVH, optional
+        Prebuilt for these vertices and faces (saves rebuilding it).
+
+    Returns
+    -------
+    ndarray, shape (K, 2), int64
+        Original face indices ``(i, j)`` with ``i < j``, sorted.
+
+    Notes
+    -----
+    See the module docstring for what counts (adjacent faces included) and the
+    precision argument. Degenerate faces are skipped. Cost: about a second for
+    a million faces on two cores, after a one-off numba compilation (cached).
+    """
+    if len(faces) < 2:
+        return np.zeros((0, 2), dtype=np.int64)
+    prep = _Prepared(vertices, faces, weld, bvh)
+    counts = prep.counts()
+    if counts.sum() == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    pairs = np.sort(prep.bvh.order[prep.pairs(counts)], axis=1)
+    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+    return pairs if max_pairs is None else pairs[: int(max_pairs)]
+
+
+def triangles_intersect(vertices: np.ndarray, face_a, face_b) -> bool:
+    """The narrow-phase test for one pair of faces (exposed for tests and debugging)."""
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    t = np.array([face_a, face_b], dtype=np.int64)
+    ct = canonical_vertex_ids(v)[t]
+    nrm, tol = face_geometry(v, t)
+    return bool(tri_tri(v, t, ct, nrm, tol, 0, 1))

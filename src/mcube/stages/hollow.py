@@ -1,0 +1,254 @@
+"""Hollowing for resin printing (``--hollow WALL_MM``): keep a wall, empty the inside.
+
+:func:`hollow` returns a volume whose isosurface at 0.5 ("above") is the
+shell: the object's own outer surface, wound outward, plus an inner surface
+at ``wall_mm`` from it, wound into the cavity (negative signed volume), so
+the extracted mesh's signed volume is the material volume.
+
+How the wall is measured
+------------------------
+The wall is measured from the surface the user will print, not from voxel
+centres: the outer marching-cubes surface is extracted exactly as the
+pipeline would, and every voxel near either wall face gets its exact signed
+distance ``s`` to that mesh (negative inside). The returned field is
+``0.5 - max(s, -wall - s) / c`` (clipped to [0, 1]), which is above 0.5
+exactly for ``-wall < s < 0``; marching cubes interpolates ``s`` linearly
+between voxels, so both faces land with sub-voxel accuracy - the outer one
+back on the original surface (to second order in voxel size over the radius
+of curvature), the inner one at ``wall_mm`` from it. The result does not
+depend on the spacing being isotropic, the grid oblique, or the affine
+mirrored.
+
+For binary inputs (masks, labels) the raw surface is terraced by about
++-0.3 voxel and the nearest-point distance from deep voxels sees the innermost
+terrace corners, which thickened the wall by 0.13 mm on average (+6.5 %
+material for an r = 20 mm sphere in 1 mm voxels). There the inner face is
+measured from a Taubin-smoothed copy of the outer surface - the surface the
+pipeline's smoothing approaches - which brought the error to 0.1-0.3 %; the
+outer face stays the raw surface. Locally the wall can then be up to ~0.4
+voxel thinner than asked where the raw surface has an inward terrace corner.
+
+A Euclidean distance transform of the inside mask in millimetres
+(``scipy.ndimage.distance_transform_edt`` with the spacing as sampling,
+computed slab by slab and clipped, to bound memory) only chooses which voxels
+need exact distances: for an inside voxel, the exact distance to the surface
+is at most its EDT depth (the segment to the nearest outside voxel centre
+crosses the surface) and at least depth minus a voxel diagonal.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import EmptyResultError, UsageError
+from ..model import Volume
+
+#: Voxel distances computed per batch (bounds temporary memory).
+_BATCH = 1_000_000
+
+
+def hollow(volume: Volume, wall_mm: float, *, level: float | None = None, inside: str | None = None,
+           label: int | None = None, min_cavity_mm3: float | None = None, engine: str = "skimage") -> Volume:
+    """A shell of thickness ``wall_mm`` as a volume to extract at 0.5 (inside above).
+
+    Parameters
+    ----------
+    volume : Volume
+        Any kind: the object is decided exactly as extraction decides it.
+    wall_mm : float
+        Wall thickness in mm; must be at least the largest voxel spacing so
+        every grid line through the wall samples it.
+    level, inside : optional
+        Isovalue and side, as for :func:`mcube.stages.extract.extract_surface`.
+    label : int, optional
+        Hollow the object ``data == label`` of a label map.
+    min_cavity_mm3 : float, optional
+        Cavities smaller than this stay solid (a pocket of a few voxels traps
+        resin and saves nothing). Default: 8 voxels.
+    engine : str
+        Marching-cubes engine used for the outer surface.
+
+    Returns
+    -------
+    Volume
+        float32, ``kind="probability"``, on the object's bounding box plus a
+        margin (affine shifted to match); ``meta["hollow_wall_mm"]`` and
+        ``meta["cavities"]`` (number of cavities kept).
+
+    Raises
+    ------
+    UsageError
+        Non-positive wall, or a wall thinner than the largest voxel spacing.
+    EmptyResultError
+        Nothing inside at the level.
+    """
+    from scipy import ndimage
+
+    from .extract import _inside_mask, extract_surface, resolve_iso, tie_free_level
+
+    wall = float(wall_mm)
+    if not np.isfinite(wall) or wall <= 0:
+        raise UsageError(f"--hollow needs a positive wall thickness in mm, got {wall_mm}")
+    spacing = volume.spacing
+    hmax = float(spacing.max())
+    if wall < hmax:
+        raise UsageError(f"wall of {wall:g} mm is thinner than the voxel spacing ({hmax:g} mm); "
+                         "use a thicker wall or resample the volume finer")
+    data = volume.data
+    if label is not None:
+        mask = data == int(label)
+        if not mask.any():
+            raise EmptyResultError(f"label {label} is not present")
+        outer = extract_surface(volume, label=int(label), engine=engine)
+    else:
+        iso, side = resolve_iso(volume, level, inside)
+        src = data.view(np.uint8) if data.dtype == bool else data
+        mask = _inside_mask(src, tie_free_level(src, iso, side), side)
+        outer = extract_surface(volume, iso, inside=side, engine=engine)
+
+    # Crop to the object with a margin of 2 voxels of outside (padded beyond
+    # the scan: extraction closes objects at the array edge the same way).
+    from .extract import _bbox
+
+    box = _bbox(mask)
+    pad = 2
+    lo = np.array([s.start for s in box]) - pad
+    hi = np.array([s.stop for s in box]) + pad
+    src_lo = np.maximum(lo, 0)
+    src_hi = np.minimum(hi, data.shape)
+    m = np.zeros(tuple(hi - lo), dtype=bool)
+    m[tuple(slice(a - l, b - l) for a, b, l in zip(src_lo, src_hi, lo))] = mask[
+        tuple(slice(a, b) for a, b in zip(src_lo, src_hi))]
+    affine = volume.affine.copy()
+    affine[:3, 3] = volume.affine[:3, :3] @ lo.astype(float) + volume.affine[:3, 3]
+
+    # Which voxels need exact distances (see module docs for the bounds).
+    diag = _max_cell_diagonal(volume.affine)
+    reach = wall + hmax + diag
+    depth = bounded_depth(m, spacing, reach + hmax)
+    outer_band = (ndimage.binary_dilation(m) & ~m) | (m & (depth <= hmax + diag))
+    inner_band = m & (depth >= wall - hmax - diag) & (depth <= reach)
+    # A binary mask's surface is terraced (+-0.3 voxel); the distance from deep
+    # voxels sees the innermost terrace corners, thickening the wall by ~0.15
+    # voxel on average (+6.5 % material on an r = 20 voxel sphere). The inner
+    # face is therefore measured from a Taubin-smoothed copy of the outer
+    # surface, the one the pipeline's smoothing will approach; the outer face
+    # itself stays the raw surface.
+    binary = label is not None or volume.kind in ("mask", "labels") or data.dtype == bool
+    ref = _taubin(outer.vertices, outer.faces) if binary else outer.vertices
+    union = outer_band | inner_band
+    idx = np.flatnonzero(union)
+    in_o, in_i = outer_band.ravel()[idx], inner_band.ravel()[idx]
+    # Signed distance to the raw surface (outer face) and to the reference
+    # (inner face). Outside the outer band the first is replaced by -depth,
+    # which is below -(hmax + diag) there and so never wins the max below;
+    # outside the inner band the second by the first.
+    so_u = -depth.ravel()[idx].astype(np.float64)
+    so_u[in_o] = _signed_distances(idx[in_o], m, affine, outer.vertices, outer.faces)
+    si_u = so_u.copy()
+    si_u[in_i] = _signed_distances(idx[in_i], m, affine, ref, outer.faces) if binary else so_u[in_i]
+    if not binary:
+        need = in_i & ~in_o
+        si_u[need] = _signed_distances(idx[need], m, affine, outer.vertices, outer.faces)
+
+    c = 4.0 * hmax
+    g = np.zeros(m.shape, dtype=np.float32)
+    # Voxels without exact distances: between the two faces -> in the wall;
+    # deeper than the inner face -> cavity; outside -> 0.
+    g[m & ~union & (depth < wall - hmax - diag)] = 1.0
+    g.ravel()[idx] = np.clip(0.5 - np.maximum(so_u, -wall - si_u) / c, 0.0, 1.0)
+
+    # Cavities too small to be worth it stay solid.
+    cavity = m & (g < 0.5)
+    lab, n_cav = ndimage.label(cavity)
+    kept = n_cav
+    if n_cav:
+        vox_mm3 = volume.voxel_volume_mm3
+        min_vox = 8 if min_cavity_mm3 is None else float(min_cavity_mm3) / vox_mm3
+        sizes = np.bincount(lab.ravel(), minlength=n_cav + 1)
+        small = np.flatnonzero(sizes < min_vox)
+        small = small[small > 0]
+        if small.size:
+            g[np.isin(lab, small)] = 1.0
+            kept = n_cav - small.size
+    del lab
+    meta = dict(volume.meta, hollow_wall_mm=wall, cavities=int(kept), crop_offset=lo.tolist())
+    return Volume(g, affine, kind="probability", label_names=dict(volume.label_names),
+                  label_colors=dict(volume.label_colors), meta=meta)
+
+
+def _signed_distances(idx, m, affine, vertices, faces) -> np.ndarray:
+    """Exact distance from voxel centres ``idx`` (flat, in ``m``) to the mesh; negative inside ``m``."""
+    from .deviation import point_mesh_distance
+
+    out = np.empty(idx.size, dtype=np.float64)
+    for b0 in range(0, idx.size, _BATCH):
+        sel = idx[b0:b0 + _BATCH]
+        ijk = np.stack(np.unravel_index(sel, m.shape), axis=1).astype(np.float64)
+        world = ijk @ affine[:3, :3].T + affine[:3, 3]
+        d = point_mesh_distance(world, vertices, faces)
+        out[b0:b0 + _BATCH] = np.where(m.ravel()[sel], -d, d)
+    return out
+
+
+def _taubin(vertices: np.ndarray, faces: np.ndarray, iterations: int = 20, lam: float = 0.5,
+            mu: float = -0.53) -> np.ndarray:
+    """Taubin lambda/mu smoothing with the uniform umbrella operator (no shrinkage).
+
+    Only used to build the reference for the inner wall; 20 iterations
+    brought the mean wall of a binary-mask sphere from 1.87 to 2.00 mm
+    (target 2, 1 mm voxels).
+    """
+    from scipy.sparse import coo_matrix
+
+    nv = vertices.shape[0]
+    f = faces
+    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
+    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2]])
+    adj = coo_matrix((np.ones(rows.size), (rows, cols)), shape=(nv, nv)).tocsr()
+    adj.data[:] = 1.0  # each neighbour once, however many faces share the edge
+    deg = np.asarray(adj.sum(axis=1)).ravel()
+    deg[deg == 0] = 1.0
+    v = vertices.copy()
+    for _ in range(iterations):
+        v += lam * (adj @ v / deg[:, None] - v)
+        v += mu * (adj @ v / deg[:, None] - v)
+    return v
+
+
+def _max_cell_diagonal(affine: np.ndarray) -> float:
+    """Longest diagonal of a grid cell in mm (sheared grids have unequal diagonals)."""
+    a = affine[:3, :3]
+    best = 0.0
+    for sy in (1.0, -1.0):
+        for sz in (1.0, -1.0):
+            best = max(best, float(np.linalg.norm(a @ np.array([1.0, sy, sz]))))
+    return best
+
+
+def bounded_depth(mask: np.ndarray, spacing, max_mm: float, slab: int = 64) -> np.ndarray:
+    """Distance (mm) from each inside voxel centre to the nearest outside voxel centre, clipped at ``max_mm``.
+
+    Computed slab by slab along the last axis with an overlap of ``max_mm``:
+    a distance up to ``max_mm`` only involves outside voxels within that
+    reach, so clipping makes the slabs agree with one global transform while
+    the EDT's temporaries (about 20 bytes per voxel) stay slab-sized.
+    Outside voxels get 0. float32.
+    """
+    from scipy import ndimage
+
+    sp = np.asarray(spacing, dtype=np.float64)
+    nk = mask.shape[2]
+    over = int(np.ceil(max_mm / sp[2])) + 1
+    out = np.zeros(mask.shape, dtype=np.float32)
+    for k0 in range(0, nk, slab):
+        k1 = min(k0 + slab, nk)
+        e0, e1 = max(k0 - over, 0), min(k1 + over, nk)
+        sub = mask[:, :, e0:e1]
+        if not sub[:, :, k0 - e0:k1 - e0].any():
+            continue
+        if sub.all():
+            out[:, :, k0:k1] = max_mm  # no outside voxel within reach
+            continue
+        d = ndimage.distance_transform_edt(sub, sampling=sp)
+        out[:, :, k0:k1] = np.minimum(d[:, :, k0 - e0:k1 - e0], max_mm)
+    return out
