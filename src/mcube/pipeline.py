@@ -101,9 +101,15 @@ def process_mesh(mesh: Mesh, opts: ExtractOptions, *, label_map: bool = False
     if iterations > 0:
         from .stages.smooth import taubin
 
+        from .stages.guard import repair_moved_vertices
+
         t0 = time.perf_counter()
-        mesh = taubin(mesh, iterations, pass_band=opts.pass_band)
-        stages.append(stage_record("smooth", t0, mesh))
+        smoothed = taubin(mesh, iterations, pass_band=opts.pass_band)
+        smoothed, n_back = repair_moved_vertices(mesh, smoothed)
+        mesh = smoothed
+        rec = stage_record("smooth", t0, mesh)
+        rec["vertices_restored"] = n_back
+        stages.append(rec)
     if opts.decimate > 0 or opts.target_faces or opts.max_error_mm:
         from .stages.decimate import decimate
 
@@ -114,10 +120,38 @@ def process_mesh(mesh: Mesh, opts: ExtractOptions, *, label_map: bool = False
             target_faces=opts.target_faces,
             max_error_mm=opts.max_error_mm,
         )
-        mesh, dec_warn = _unpack_decimation(out)
+        decimated, dec_warn = _unpack_decimation(out)
         warnings += dec_warn
+        decimated, note = _verified_decimation(mesh, decimated, opts)
+        if note:
+            warnings.append(note)
+        mesh = decimated
         stages.append(stage_record("decimate", t0, mesh))
     return mesh, stages, warnings, reference
+
+
+def _verified_decimation(before: Mesh, after: Mesh, opts: ExtractOptions) -> tuple[Mesh, str | None]:
+    """Keep a decimation only if it left the surface whole; else retry gentler, else skip.
+
+    Quadric collapses can make faces cross on thin bone (measured: 8 crossing
+    pairs on the pancreas CT at 50 %); a mesh that claims to be print-ready must
+    not, so we verify with the full check and back off.
+    """
+    from .stages.decimate import decimate
+    from .stages.guard import surface_ok
+
+    if not surface_ok(before) or surface_ok(after):
+        return after, None
+    reduction = opts.decimate or (1.0 - (opts.target_faces or before.n_faces) / max(before.n_faces, 1))
+    for factor in (0.5, 0.25):
+        r = reduction * factor
+        if r < 0.05:
+            break
+        trial, _ = _unpack_decimation(decimate(before, reduction=r, max_error_mm=opts.max_error_mm))
+        if surface_ok(trial):
+            return trial, (f"decimation to {reduction:.0%} made crossing or degenerate faces; "
+                           f"used {r:.0%} instead")
+    return before, f"decimation to {reduction:.0%} could not keep the surface whole; left undecimated"
 
 
 def _unpack_decimation(out) -> tuple[Mesh, list[str]]:

@@ -136,6 +136,8 @@ def taubin(
             if fixed is not None:
                 v[fixed] = keep
     v += c
+    if fixed is not None:
+        v[fixed] = mesh.vertices[fixed]  # bit-exact: no round trip through the centring
     normals = None
     if mesh.normals is not None:
         from .decimate import vertex_normals
