@@ -50,5 +50,5 @@ def _admesh_agrees(path, entry, single: bool):
     assert a["facets_reversed"] == 0 and a["backwards_edges"] == 0
     assert a["parts"] == entry["components"]
     assert a["volume_mm3"] == pytest.approx(entry["volume_mm3"], rel=1e-3)
-    if single:
+    if single and entry["components"] == 1:
         assert opens_as_single_manifold_part(a)

@@ -92,7 +92,12 @@ def test_pancreas_bone_defaults_stay_closed_and_keep_volume(pancreas_default):
     assert rep["watertight"] and rep["manifold"] and rep["print_ready"], rep["problems"]
     mesh = read_mesh(out / "bone.stl")
     assert _manifold(mesh)
-    assert rep["faces"] < 0.6 * raw["faces"]  # decimation on by default
+    # Decimation is on by default, but kept only as far as the surface stays whole: where
+    # 50 % would make faces cross on thin bone it backs off and says so in the report.
+    dec = next(s for s in rep["stages"] if s["name"] == "decimate")
+    assert dec["faces"] == rep["faces"] < raw["faces"]
+    if rep["faces"] > 0.55 * raw["faces"]:
+        assert any("decimation" in w for w in rep["warnings"])
     # Smoothed + decimated volume within 1 % of plain marching cubes.
     assert rep["volume_mm3"] == pytest.approx(raw["volume_mm3"], rel=0.01)
     smooth = next(s for s in rep["stages"] if s["name"] == "smooth")
