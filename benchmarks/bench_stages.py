@@ -68,7 +68,7 @@ def load_surface(iso: float) -> tuple[Mesh, str]:
 
         v = load_volume(series)
         return extract_surface(v, iso), f"ct-pancreas at iso {iso:g}"
-    from test_stages import ct_like_bone  # synthetic fallback, upsampled to ~1 M faces
+    from meshes import ct_like_bone  # synthetic fallback, upsampled to ~1 M faces
 
     v = ct_like_bone()
     big = np.kron(v.data, np.ones((3, 3, 3), dtype=np.int16))

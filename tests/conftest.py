@@ -20,3 +20,20 @@ def shared_path(*parts: str) -> Path:
 @pytest.fixture
 def shared():
     return shared_path
+
+
+@pytest.fixture(scope="module")
+def bone_mesh():
+    """The CT-like bone surface at iso 300 (tests/meshes.py): shells, a fin, ~1100 noise specks."""
+    from meshes import ct_like_bone
+    from mcube.stages.extract import extract_surface
+
+    return extract_surface(ct_like_bone(), 300)
+
+
+@pytest.fixture(scope="module")
+def terraced_sphere():
+    """(mesh, radius, centre) of a binary-mask sphere on an anisotropic oblique grid."""
+    from meshes import terraced_sphere_case
+
+    return terraced_sphere_case()

@@ -238,13 +238,45 @@ def test_multi_body_list_and_json():
     assert set(("faces", "vertices", "shells", "volume_mm3", "area_mm2", "bbox_mm", "problems")) <= set(d)
 
 
-def test_nonmanifold_vertex_count_matches_topology(sphere):
-    # The fast per-vertex fan count agrees with mcube.topology's corner graph.
+def _corner_graph_nonmanifold_vertices(f, nv):
+    """Reference: corners (face, vertex) linked across each edge shared by two
+    faces; a vertex whose corners form more than one component is non-manifold."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
+    m = len(f)
+    he = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    q = np.repeat([0, 1, 2], m)  # corner index of he[:, 0] in its face; he[:, 1] is at (q + 1) % 3
+    t = np.tile(np.arange(m), 3)
+    key = np.minimum(he[:, 0], he[:, 1]) * nv + np.maximum(he[:, 0], he[:, 1])
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    same = np.flatnonzero(ks[1:] == ks[:-1])  # consecutive half-edges of one edge
+    i, j = order[same], order[same + 1]
+
+    def corner(h, vert):
+        qq = np.where(f[t[h], q[h]] == vert, q[h], (q[h] + 1) % 3)
+        return 3 * t[h] + qq
+    rows = np.r_[corner(i, he[i, 0]), corner(i, he[i, 1])]
+    cols = np.r_[corner(j, he[i, 0]), corner(j, he[i, 1])]
+    g = coo_matrix((np.ones(rows.size), (rows, cols)), shape=(3 * m, 3 * m))
+    _, lab = connected_components(g, directed=False)
+    vert_of_corner = f.ravel()
+    pairs = np.unique(np.c_[vert_of_corner, lab], axis=0)
+    return int(np.count_nonzero(np.bincount(pairs[:, 0]) > 1))
+
+
+def test_nonmanifold_vertex_count_matches_corner_graph(sphere):
+    # The compiled per-vertex fan count agrees with an independent corner-graph formulation.
     rng = np.random.default_rng(3)
     for _ in range(5):
         keep = rng.random(sphere.n_faces) > 0.3  # ragged patches: many bow-ties
         f = sphere.faces[keep]
-        assert nonmanifold_vertex_count(f, sphere.n_vertices) == nonmanifold_vertices(f, sphere.n_vertices)
+        n = nonmanifold_vertex_count(f, sphere.n_vertices)
+        ref = _corner_graph_nonmanifold_vertices(f, sphere.n_vertices)
+        assert n == nonmanifold_vertices(f, sphere.n_vertices) == ref
+        assert n > 20
 
 
 @needs_admesh

@@ -154,3 +154,92 @@ def test_bad_input():
         surface_deviation(m, Mesh(np.zeros((0, 3)), np.zeros((0, 3), int)))
     with pytest.raises(ValueError):
         surface_deviation(m, m, samples_per_mm2=0.0)
+
+
+# ----------------------------------------------------------------------------
+# the hashed-grid search (issue #6): both paths exact, order does not matter
+# ----------------------------------------------------------------------------
+
+
+def test_far_points_take_the_bvh_path_exactly():
+    from mcube.stages import deviation as dev
+
+    rng = np.random.default_rng(11)
+    m = icosphere(3, 10.0)
+    v = m.vertices + rng.normal(scale=0.3, size=m.vertices.shape)
+    f = np.asarray(m.faces, dtype=np.int64)
+    u = rng.normal(size=(300, 3))
+    near = CENTER + u / np.linalg.norm(u, axis=1, keepdims=True) * rng.uniform(8.5, 11.5, size=(300, 1))
+    far = CENTER + 400.0 * rng.normal(size=(50, 3)) / 1.7  # hundreds of cells away
+    grid = dev._Grid(v, f, dev._face_stats(v, f)[0])
+    got_near = grid.distances(near)
+    assert grid._bvh is None  # all answered by the grid
+    got = grid.distances(np.vstack([near, far]))
+    assert grid._bvh is not None  # the far ones went to the BVH
+    want = brute_force_distance(np.vstack([near, far]), v, f)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(got[:300], got_near)
+    assert got[300:].min() > 50
+
+
+def test_mesh_of_one_point_and_non_finite_vertices():
+    # All faces collapse to one point (zero-size grid cells) ...
+    p0 = np.array([1.0, 2.0, 3.0])
+    v = np.tile(p0, (3, 1))
+    pts = p0 + np.array([[0.0, 0.0, 0.0], [3.0, 4.0, 0.0], [0.0, 0.0, -2.5]])
+    np.testing.assert_allclose(point_mesh_distance(pts, v, [[0, 1, 2]]), [0.0, 5.0, 2.5], atol=1e-15)
+    # ... and faces with a non-finite corner are ignored by the deviation.
+    a = icosphere(2)
+    bad = a.copy_with(vertices=np.vstack([a.vertices, [np.nan, 0, 0]]),
+                      faces=np.vstack([a.faces, [[0, 1, a.n_vertices]]]))
+    assert surface_deviation(bad, a) == pytest.approx(surface_deviation(a, a), abs=1e-12)
+
+
+def test_result_does_not_depend_on_vertex_or_face_order():
+    rng = np.random.default_rng(3)
+    a = icosphere(4, 20.0)
+    b = a.copy_with(vertices=a.vertices + rng.normal(scale=0.2, size=a.vertices.shape))
+    pv, pf = rng.permutation(b.n_vertices), rng.permutation(b.n_faces)
+    inv = np.empty_like(pv)
+    inv[pv] = np.arange(pv.size)
+    b2 = Mesh(b.vertices[pv], inv[b.faces[pf]])
+    d1, d2 = deviation_details(a, b), deviation_details(a, b2)
+    assert d1.max_mm == d2.max_mm and d1.samples == d2.samples
+    assert d1.mean_mm == pytest.approx(d2.mean_mm, rel=1e-12)
+    assert 0.3 < d1.max_mm < 1.5
+
+
+@pytest.mark.shared
+def test_grid_equals_bvh_on_real_ct():
+    """ct-pancreas bone (848 k faces): the grid search returns the BVH's distances bit for bit."""
+    from conftest import shared_path
+    from mcube.io.load import load_volume
+    from mcube.selfintersect import LEAF, TriangleBVH
+    from mcube.stages import deviation as dev
+
+    m = extract_surface(load_volume(shared_path("ct-pancreas", "series")), 300, inside="above", engine="fast")
+    v, f = dev._spatial_order(*dev._finite(m))
+    rng = np.random.default_rng(0)
+    pts = v[rng.choice(len(v), 40_000, replace=False)] + rng.normal(scale=0.5, size=(40_000, 3))
+    pts = np.vstack([pts, v.mean(axis=0) + rng.normal(scale=80.0, size=(200, 3))])  # some far ones
+    got = point_mesh_distance(pts, m.vertices, m.faces)
+    bvh = TriangleBVH(v, f)
+    want = np.sqrt(dev._bvh_nearest(pts, v, bvh.faces, bvh.node_box, bvh.log2_leaves, LEAF, np.full(len(pts), np.inf)))
+    np.testing.assert_array_equal(got, want)
+    assert np.median(got[:40_000]) < 1.0 < got.max()
+
+
+def test_one_huge_triangle_does_not_blow_up_the_grid():
+    # A fine sphere plus one 2 m oblique triangle: binned at the sphere's edge
+    # length it would touch ~10^9 cells; the grid coarsens instead.
+    from mcube.stages import deviation as dev
+
+    a = icosphere(4, 20.0)
+    big = CENTER + np.array([[-1000.0, -1000.0, -1000.0], [1000.0, -900.0, 1000.0], [0.0, 1000.0, 0.0]])
+    v = np.vstack([a.vertices, big])
+    f = np.vstack([a.faces, [[a.n_vertices, a.n_vertices + 1, a.n_vertices + 2]]]).astype(np.int64)
+    grid = dev._Grid(v, f, dev._face_stats(v, f)[0])
+    assert grid.items.size <= dev._MAX_ITEMS_PER_TRI * (f.shape[0] + 4096)
+    rng = np.random.default_rng(4)
+    pts = CENTER + rng.normal(scale=25.0, size=(200, 3))
+    np.testing.assert_allclose(grid.distances(pts), brute_force_distance(pts, v, f), rtol=1e-12, atol=1e-12)

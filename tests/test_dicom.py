@@ -553,3 +553,67 @@ def test_real_oblique_rtutils_slices():
         k = vol.meta["sop_instance_uids"].index(ds.SOPInstanceUID)
         for i, j in [(0, 0), (99, 49), (10, 40)]:
             np.testing.assert_allclose(vol.index_to_world([[i, j, k]])[0], dicom_world(ds, i, j), atol=1e-6)
+
+
+# ---------------------------------------------------------------------------
+# The lean header reader (scan speed) must agree with pydicom's
+# ---------------------------------------------------------------------------
+def _headers_both_ways(files):
+    from mcube.io import dicom_scan as S
+
+    out = []
+    with S.quiet_pydicom():
+        for f in files:
+            lean = S.read_header_lean(f)
+            ds = pydicom.dcmread(f, force=True, defer_size=1024, specific_tags=S.SCAN_TAGS + ["PixelData"])
+            S.parse_all(ds)
+            size = f.stat().st_size
+            out.append((lean, S._header(f, ds, size), None if lean is None else S._header(f, lean, size), ds))
+    return out
+
+
+def _same_header(a, b):
+    fields = [k for k in a.__dataclass_fields__ if k != "dataset"]
+    return {k: (getattr(a, k), getattr(b, k)) for k in fields if getattr(a, k) != getattr(b, k)}
+
+
+@pytest.mark.parametrize("ts", [None, uid.ImplicitVRLittleEndian, uid.JPEG2000Lossless, uid.RLELossless])
+def test_lean_header_reader_agrees_with_pydicom(tmp_path, ts):
+    data = 2 * ramp((32, 32, 3))  # even: exact with slope 2; J2K needs 32x32
+    files = fac.write_series(tmp_path, data, OBLIQUE, transfer_syntax=ts, rescale=(2.0, -1024.0),
+                             series_description="Thorax ä 1.5 mm")
+    for lean, ref, got, ds in _headers_both_ways(files):
+        assert lean is not None  # the common case is read without pydicom
+        assert _same_header(ref, got) == {}
+        for key in ("SeriesInstanceUID", "StudyInstanceUID", "FrameOfReferenceUID", "Modality", "SOPClassUID",
+                    "SeriesDescription", "ImageType"):
+            assert str(lean.get(key, "")) == str(ds.get(key, ""))
+    # ... and gives the same volume as before, to the voxel.
+    vol = load_dicom(tmp_path)
+    np.testing.assert_array_equal(vol.data, data)
+
+
+def test_lean_header_reader_declines_what_it_does_not_handle(tmp_path):
+    from mcube.io.dicom_scan import read_header_lean
+
+    data = ramp((6, 5, 4))
+    bare = fac.write_series(tmp_path / "bare", data, OBLIQUE, preamble=False)
+    multi = fac.write_multiframe(tmp_path / "mf.dcm", data, OBLIQUE)
+    assert read_header_lean(bare[0]) is None  # no "DICM": pydicom's forced read
+    assert read_header_lean(multi) is None  # multi-frame: pydicom's data set is kept
+    # Both still load, through pydicom.
+    np.testing.assert_array_equal(load_dicom(tmp_path / "bare").data, data)
+    np.testing.assert_array_equal(load_dicom(multi).data, data)
+
+
+@needs_shared
+def test_lean_header_reader_agrees_on_real_files():
+    files = sorted((SHARED / "ct-pancreas" / "series").glob("*.dcm"))[:20]
+    files += sorted(p for p in (SHARED / "totalsegmentator" / "example_ct_dicom").iterdir() if p.is_file())[:5]
+    files += [SHARED / "ct-pancreas" / "rtstruct.dcm"]
+    both = _headers_both_ways(files)
+    assert sum(lean is not None for lean, *_ in both) == len(files)
+    for lean, ref, got, ds in both[:-1]:
+        assert _same_header(ref, got) == {}
+    lean, *_ , ds = both[-1]  # the RTSTRUCT: sequences skipped, identity read
+    assert lean["Modality"] == ds.Modality == "RTSTRUCT" and lean.pixel is None

@@ -174,3 +174,84 @@ def test_l_shape_not_mirrored():
         parts = [((20, 5, 5), 4000.0), ((5, 17.5, 5), 1500.0), ((35, 5, 14), 800.0)]
         expect = corner + sum(np.array(p) * w for p, w in parts) / sum(w for _, w in parts)
         assert np.linalg.norm(c - expect) < 0.6 * max(sp)
+
+
+# --------------------------------------------------------------------------
+# Fast and lean: default engine, memory order, dtypes, no volume copies
+# --------------------------------------------------------------------------
+def _ct_like(shape=(70, 64, 40), seed=3):
+    """int16 'CT': noisy soft tissue, a bone block touching two faces of the array."""
+    rng = np.random.default_rng(seed)
+    data = rng.normal(40, 25, shape).astype(np.int16)
+    data[10:50, 20:45, :] = 700  # bone through every slice: reaches the first and last
+    data[:, :, :3] = -1000
+    return data
+
+
+def _triangles(mesh):
+    """World triangles as a sorted set of rounded coordinate triples (order-free)."""
+    t = np.round(mesh.vertices[mesh.faces], 8)
+    out = []
+    for tri in map(lambda x: [tuple(r) for r in x], t):
+        m = tri.index(min(tri))
+        out.append(tuple(tri[m:] + tri[:m]))
+    return sorted(out)
+
+
+def test_default_engine_is_fast_and_agrees_with_skimage():
+    from mcube.options import ExtractOptions
+
+    assert ExtractOptions().engine == "fast"
+    vol = _volume(lambda xyz: P.ellipsoid_field(xyz, CENTER, (20.0, 13.0, 9.0)), (60, 50, 40), GRIDS[2])
+    fast, sk = extract_surface(vol), extract_surface(vol, engine="skimage")
+    _closed_manifold(fast)
+    assert measure(fast)["volume_mm3"] == pytest.approx(measure(sk)["volume_mm3"], rel=1e-3)
+
+
+@pytest.mark.parametrize("mirror", [False, True])
+def test_memory_order_and_integer_width_do_not_change_the_surface(mirror):
+    data = _ct_like()
+    a = P.make_affine((0.7, 0.8, 2.5), (5.0, -3.0, 60.0), P.rotation(10, -20, 30))
+    if mirror:
+        a[:3, 0] *= -1
+    ref = extract_surface(Volume(data, a), 300)
+    _closed_manifold(ref)
+    assert signed_volume(ref.vertices, ref.faces) > 0
+    tris = _triangles(ref)
+    for variant in (np.asfortranarray(data), data.astype(np.int32), np.asfortranarray(data.astype(np.uint16) + 2000)):
+        iso = 300 + (2000 if variant.dtype == np.uint16 else 0)
+        mesh = extract_surface(Volume(variant, a), iso)
+        assert mesh.n_faces == ref.n_faces and mesh.n_vertices == ref.n_vertices
+        if variant.dtype == np.uint16:  # same cubes; values shifted, vertices identical
+            np.testing.assert_allclose(np.sort(mesh.vertices, axis=0), np.sort(ref.vertices, axis=0), atol=1e-9)
+        else:
+            assert _triangles(mesh) == tris
+
+
+def test_extraction_makes_no_copy_of_the_volume():
+    """Peak traced memory: the mesh, the bit-packed states (1/16 of int16), no crop or mask."""
+    import tracemalloc
+
+    data = np.asfortranarray(_ct_like((160, 150, 120)))
+    data[:4, :4, 4:8] = data[-4:, -4:, -4:] = 700  # bone in two far corners: the box is the volume
+    vol = Volume(data, P.make_affine((0.7, 0.7, 1.5)))
+    extract_surface(vol, 300)  # kernels loaded
+    tracemalloc.start()
+    try:
+        mesh = extract_surface(vol, 300)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    mesh_bytes = mesh.vertices.nbytes + mesh.faces.nbytes
+    # The previous version peaked at a padded int16 crop + a bool mask: 1.3x
+    # the volume here. Now: the bits (1/16 of int16) and per-row counters
+    # (0.27x on this small, short-rowed volume).
+    assert peak - mesh_bytes < 0.4 * data.nbytes, (peak, mesh_bytes, data.nbytes)
+
+
+def test_empty_result_messages_for_both_sides():
+    data = np.linspace(-1024, 250, 1000).reshape(10, 10, 10).astype(np.int16)
+    with pytest.raises(EmptyResultError, match=r"no surface at iso -2000 \(inside below\).*-1024…250"):
+        extract_surface(Volume(data, np.eye(4)), -2000, inside="below")
+    with pytest.raises(EmptyResultError, match=r"every voxel is 0 \(an empty mask\)"):
+        extract_surface(Volume(np.zeros((6, 6, 6), np.uint8), np.eye(4), kind="mask"))

@@ -164,8 +164,8 @@ def test_smoothing_removes_terracing_and_keeps_volume():
 
 def test_unsmoothed_crop_equals_full_volume_extraction():
     vol = _multilabel(mirror=True)
-    for r in extract_labels(vol, [2, 6], smooth_mask_sigma_mm=0, preserve_volume=False):
-        full = extract_surface(vol, label=r.label)
+    for r in extract_labels(vol, [2, 6], smooth_mask_sigma_mm=0, preserve_volume=False, engine="skimage"):
+        full = extract_surface(vol, label=r.label, engine="skimage")
         np.testing.assert_allclose(r.mesh.vertices, full.vertices, atol=1e-9)
         np.testing.assert_array_equal(r.mesh.faces, full.faces)
 

@@ -299,6 +299,40 @@ def test_nifti_broken_files(tmp_path):
         load_volume(junk)
 
 
+def test_nifti_gz_streams_into_the_volume_exactly(tmp_path):
+    """.nii.gz is inflated straight into the array: same voxels as nibabel,
+    multi-member streams (pigz/bgzip) followed, the peak no bigger than the volume."""
+    import tracemalloc
+
+    nib = _nib()
+    data = np.random.default_rng(5).integers(-1000, 2000, (160, 160, 160)).astype(np.int16)  # 8 MB
+    plain = _save_nifti(tmp_path / "v.nii", data, np.diag([0.7, 0.8, 2.0, 1.0]))
+    raw = plain.read_bytes()
+    single = tmp_path / "single.nii.gz"
+    single.write_bytes(gzip.compress(raw))
+    multi = tmp_path / "multi.nii.gz"
+    cuts = [0, 200, 3_000_001, 6_500_000, len(raw)]  # members end inside the header and mid-voxel
+    multi.write_bytes(b"".join(gzip.compress(raw[a:b]) for a, b in zip(cuts, cuts[1:])))
+    for path in (single, multi):
+        ref = np.asanyarray(nib.load(str(path)).dataobj.get_unscaled())
+        vol = load_volume(path)
+        assert vol.data.dtype == np.int16 and vol.data.flags.f_contiguous
+        np.testing.assert_array_equal(vol.data, ref)
+        np.testing.assert_array_equal(vol.data, data)
+    tracemalloc.start()
+    try:
+        vol = load_volume(single)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    # nibabel's gzip path peaked at 2x the volume (bytes + array); streaming: 1x + ~5 MB of buffers.
+    assert peak < vol.data.nbytes + 6 * 2**20 < 2 * vol.data.nbytes, (peak, vol.data.nbytes)
+    cut = tmp_path / "cut.nii.gz"
+    cut.write_bytes(single.read_bytes()[: len(single.read_bytes()) // 2])
+    with pytest.raises(InputFormatError, match="cut.nii.gz.*truncated"):
+        load_volume(cut)
+
+
 # --------------------------------------------------------------------------
 # NRRD / MetaImage via SimpleITK
 # --------------------------------------------------------------------------

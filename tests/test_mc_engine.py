@@ -520,3 +520,144 @@ def test_concurrent_calls_from_threads():
     for v, f in results:
         np.testing.assert_array_equal(v, ref_v)
         np.testing.assert_array_equal(f, ref_f)
+
+
+# --------------------------------------------------------------------------
+# Lean extraction: windows, virtual padding, in-kernel mapping, dtypes
+# --------------------------------------------------------------------------
+def _field(order="C", dtype=np.float32, seed=11, shape=(19, 23, 70)):
+    rng = np.random.default_rng(seed)
+    a = ndi.gaussian_filter(rng.standard_normal(shape), 1.5) * 1000
+    return np.array(a.astype(dtype), order=order)
+
+
+@pytest.mark.parametrize("order", ["C", "F"])
+@pytest.mark.parametrize("dtype", [np.float32, np.int16, np.uint8])
+@pytest.mark.parametrize("inside", ["above", "below"])
+def test_window_and_virtual_pad_equal_an_explicit_padded_copy(order, dtype, inside):
+    a = _field(order, np.float32)
+    a = (a > 30).astype(dtype, order=order) if dtype == np.uint8 else a.astype(dtype, order=order)
+    iso = 0.5 if dtype == np.uint8 else 30.5
+    window = (slice(2, 17), slice(3, None), slice(1, 68))
+    pad = a.min() if inside == "above" else a.max()
+    copy = np.pad(a[window], 1, constant_values=pad)
+    copy = np.asfortranarray(copy) if order == "F" else copy  # same memory order: same numbering
+    ref_v, ref_f = marching_cubes_fast(copy, iso, inside=inside)
+    v, f = marching_cubes_fast(a, iso, inside=inside, window=window, pad=pad)
+    assert len(ref_f) > 1000
+    np.testing.assert_array_equal(v, ref_v)
+    np.testing.assert_array_equal(f, ref_f)
+    # Without a pad, a window is the same as the sliced array (open at the border).
+    v, f = marching_cubes_fast(a, iso, inside=inside, window=window)
+    rv, rf = marching_cubes_fast(np.array(a[window], order=order), iso, inside=inside)
+    np.testing.assert_array_equal(v, rv)
+    np.testing.assert_array_equal(f, rf)
+
+
+def test_virtual_pad_closes_a_surface_at_the_array_border():
+    a = np.zeros((12, 10, 9), np.int16)
+    a[:6, 3:8, :] = 500  # touches three faces of the array
+    v, f = marching_cubes_fast(a, 250, pad=0)
+    assert_closed_manifold(v, f)
+    # Iso halfway: the 6x5x9 voxel box with its 12 edges chamfered (1/8 voxel
+    # per unit length lost) and 8 corner cuts (1/12 each given back).
+    assert signed_volume(v, f) == pytest.approx(6 * 5 * 9 - (6 + 5 + 9) / 2 + 8 / 12, abs=1e-9)
+    rv, rf = marching_cubes_fast(np.pad(a, 1), 250)
+    np.testing.assert_array_equal(v, rv)
+    np.testing.assert_array_equal(f, rf)
+    with pytest.raises(UsageError, match="pad value"):
+        marching_cubes_fast(a, 250, pad=40000)  # not an int16
+    with pytest.raises(UsageError, match="step 1"):
+        marching_cubes_fast(a, 250, window=(slice(None, None, 2), slice(None), slice(None)))
+
+
+def test_affine_offset_and_flip_are_applied_in_the_kernel():
+    a = _field("F", np.int16)
+    A = np.array([[0.0, -0.8, 0.1, 5.0], [0.9, 0.0, 0.0, -3.0], [0.0, 0.05, -2.5, 7.0], [0, 0, 0, 1.0]])
+    off = np.array([-1.0, 2.5, 10.0])
+    v, f = marching_cubes_fast(a, 30.5)
+    w, g = marching_cubes_fast(a, 30.5, affine=A, offset=off, flip=True)
+    np.testing.assert_allclose(w, (v + off) @ A[:3, :3].T + A[:3, 3], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(g, f[:, ::-1])  # every triangle reversed, nothing else
+    # The determinant is negative: flipped triangles are outward in world space.
+    assert np.linalg.det(A[:3, :3]) < 0 and signed_volume(w, g) > 0
+    with pytest.raises(UsageError, match="4x4"):
+        marching_cubes_fast(a, 30.5, affine=np.eye(3))
+
+
+def test_kernel_dtype_is_exact_and_narrow():
+    from mcube.stages.mc_engine import kernel_dtype
+
+    assert kernel_dtype(np.int32, -1024, 3071) == np.int16
+    assert kernel_dtype(np.uint16, 0, 32767) == np.int16
+    assert kernel_dtype(np.uint16, 0, 40000) == np.float32
+    assert kernel_dtype(np.int32, -5, 1 << 24) == np.float32
+    assert kernel_dtype(np.int64, 0, (1 << 24) + 1) == np.float64
+    assert kernel_dtype(np.int8) == np.int16 and kernel_dtype(bool) == np.uint8
+    assert kernel_dtype(">i2") == np.int16 and kernel_dtype(np.float16) == np.float32
+    # Values beyond int16 and float32's integers still give the exact surface.
+    base = (_field("C", np.float32) > 30).astype(np.int64)
+    for scale, offset in [(70_000, 0), (3, (1 << 40))]:
+        big = base * scale + offset
+        level = offset + scale / 2
+        ref = marching_cubes_fast(big.astype(np.float64), level)
+        got = marching_cubes_fast(big, level)
+        np.testing.assert_array_equal(got[1], ref[1])
+        np.testing.assert_allclose(got[0], ref[0], rtol=0, atol=1e-9)
+
+
+def test_cold_cache_is_announced_once(monkeypatch, caplog):
+    import logging
+
+    from mcube.stages import mc_engine
+
+    a = (_field("C", np.float32, shape=(8, 8, 8)) > 0).astype(np.uint8)
+    monkeypatch.setattr(mc_engine, "_CACHE_CHECKED", False)
+    monkeypatch.setattr(mc_engine._fill._cache._cache_file, "_load_index", lambda: {})
+    with caplog.at_level(logging.INFO, logger="mcube"):
+        marching_cubes_fast(a, 0.5)
+        marching_cubes_fast(a, 0.5)
+    assert [r.getMessage() for r in caplog.records].count(
+        "compiling the marching-cubes kernels once (cached afterwards)") == 1
+    # A warm cache (the real index) says nothing.
+    monkeypatch.setattr(mc_engine, "_CACHE_CHECKED", False)
+    monkeypatch.undo()
+    caplog.clear()
+    monkeypatch.setattr(mc_engine, "_CACHE_CHECKED", False)
+    with caplog.at_level(logging.INFO, logger="mcube"):
+        marching_cubes_fast(a, 0.5)
+    assert not [r for r in caplog.records if "compiling" in r.getMessage()]
+
+
+def test_tables_cache_matches_a_fresh_build_and_survives_damage(tmp_path, monkeypatch):
+    fresh = mc_tables.build_tables()
+    path = tmp_path / "tables.npz"
+    monkeypatch.setattr(mc_tables, "_cache_path", lambda: path)
+    for state in ("absent", "written", "damaged"):
+        if state == "damaged":
+            path.write_bytes(b"not an npz")
+        mc_tables.resolved_tables.cache_clear()
+        try:
+            got = mc_tables.resolved_tables()
+        finally:
+            mc_tables.resolved_tables.cache_clear()
+        assert path.is_file(), state
+        for name, x, y in zip(fresh._fields, got, fresh):
+            assert x.dtype == y.dtype and np.array_equal(x, y), (state, name)
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="needs fork")
+def test_works_in_a_forked_child_after_use_in_the_parent():
+    """The passes run in a thread pool; a forked child must not wait on the parent's threads."""
+    import multiprocessing as mp
+
+    a = _field("C", np.float32, shape=(110, 100, 100))  # big enough for two threads
+    ref = marching_cubes_fast(a, 30.5)
+    ctx = mp.get_context("fork")
+    with ctx.Pool(1) as pool:
+        n_faces = pool.apply_async(_faces_in_child, (a,)).get(timeout=60)
+    assert n_faces == len(ref[1]) > 1000
+
+
+def _faces_in_child(a):
+    return len(marching_cubes_fast(a, 30.5)[1])

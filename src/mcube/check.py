@@ -8,10 +8,13 @@ no two faces intersect, and every shell faces outward - except cavity walls:
 an inward-facing shell that lies inside an outward one (a hollowed part, a
 bone's marrow space) is a legitimate cavity.
 
-Cost, after the one-off numba compilation (cached on disk): 2.4-3.3 s of CPU
-for 0.85-1.1 M-face marching-cubes meshes (a CT bone with 342 cavities, a
-gyroid), about a third of it the self-intersection test, which runs on both
-cores; wall time 5.8-9 s measured with the shared 2-core machine at load 6-8.
+Cost, after the one-off numba compilation (cached on disk): 1.3 s of CPU
+for the 848 k-face smoothed CT bone surface (1302 shells, 342 cavities),
+half of it the self-intersection narrow phase; every pass but the CSR
+build runs on both cores. (It was 2.4 s of CPU before the topology counts
+became one compiled per-vertex pass, components a union-find, welding a
+hash table and the cavity rays parallel.) Loading the cached kernels in a
+fresh process costs ~0.1 s on top of numba's own ~0.2 s start-up.
 See tests/test_check.py::test_million_face_timing (MCUBE_BENCH=1).
 """
 from __future__ import annotations
@@ -20,7 +23,7 @@ import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from .model import Mesh
 
@@ -70,7 +73,8 @@ def _plural(n: int, one: str, many: str | None = None) -> str:
     return f"{n} {one if n == 1 else (many or one + 's')}"
 
 
-def check_mesh(mesh: Mesh | list[Mesh], *, intersections: bool = True) -> CheckResult | list[CheckResult]:
+def check_mesh(mesh: Mesh | list[Mesh], *, intersections: bool = True,
+               locate: bool = False) -> CheckResult | list[CheckResult]:
     """Check a mesh (or each body of a multi-body file) for print-readiness.
 
     Parameters
@@ -79,26 +83,30 @@ def check_mesh(mesh: Mesh | list[Mesh], *, intersections: bool = True) -> CheckR
         A list (a multi-body 3MF) is checked body by body.
     intersections : bool
         Run the self-intersection test (the most expensive part).
+    locate : bool
+        Also set ``bad_faces`` (bool per face): degenerate faces and faces in
+        a self-intersecting pair, from the same passes (the guarded stages
+        repair around them).
 
     Returns
     -------
     CheckResult or list of CheckResult
     """
     if isinstance(mesh, (list, tuple)):
-        return [check_mesh(m, intersections=intersections) for m in mesh]
+        return [check_mesh(m, intersections=intersections, locate=locate) for m in mesh]
     t0 = time.perf_counter()
-    res = _check(mesh, intersections)
+    res = _check(mesh, intersections, locate)
     res.name = mesh.name
     res.print_ready = not res.problems
     res.seconds = round(time.perf_counter() - t0, 4)
     return res
 
 
-def _check(mesh: Mesh, intersections: bool) -> CheckResult:
-    from .selfintersect import TriangleBVH, canonical_vertex_ids, count_self_intersections
-    from .topology import edge_stats, face_components
+def _check(mesh: Mesh, intersections: bool, locate: bool = False) -> CheckResult:
+    from .selfintersect import TriangleBVH, canonical_vertex_ids, count_self_intersections, self_intersections
 
-    v, f = mesh.vertices, mesh.faces
+    v = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
+    f = np.ascontiguousarray(mesh.faces, dtype=np.int64)
     nv, m = mesh.n_vertices, mesh.n_faces
     res = CheckResult(print_ready=False, faces=m, vertices=nv)
     probs = res.problems
@@ -118,59 +126,66 @@ def _check(mesh: Mesh, intersections: bool) -> CheckResult:
     res.nonfinite_vertices = int(nv - finite.sum())
     if res.nonfinite_vertices:
         probs.append(f"{_plural(res.nonfinite_vertices, 'vertex', 'vertices')} with non-finite coordinates")
-    used = np.zeros(nv, dtype=bool)
-    used[f.ravel()] = True
-    used &= finite
-    if used.any():
-        res.bbox_mm = [v[used].min(axis=0).tolist(), v[used].max(axis=0).tolist()]
+    used, box, n_used, scale = _extents(v, f, finite)
+    vu = v if n_used == nv else v[used]  # no copy in the usual case
+    if n_used:
+        res.bbox_mm = [box[0].tolist(), box[1].tolist()]
 
-    es = edge_stats(f, nv)
-    res.boundary_edges, res.nonmanifold_edges = es.boundary_edges, es.nonmanifold_edges
-    res.misoriented_edges = es.misoriented_edges
-    if es.boundary_edges:
+    # One pass over the vertex -> corner incidence for every edge and vertex count.
+    topo = topology_counts(f, nv)
+    res.boundary_edges, res.nonmanifold_edges = topo.boundary_edges, topo.nonmanifold_edges
+    res.misoriented_edges = topo.misoriented_edges
+    if topo.boundary_edges:
         res.holes = boundary_loops(f, nv)
-        probs.append(f"{_plural(es.boundary_edges, 'open edge')} ({_plural(res.holes, 'hole')})")
-    if es.nonmanifold_edges:
-        probs.append(f"{_plural(es.nonmanifold_edges, 'non-manifold edge')}")
-    res.nonmanifold_vertices = nonmanifold_vertex_count(f, nv)
+        probs.append(f"{_plural(topo.boundary_edges, 'open edge')} ({_plural(res.holes, 'hole')})")
+    if topo.nonmanifold_edges:
+        probs.append(f"{_plural(topo.nonmanifold_edges, 'non-manifold edge')}")
+    res.nonmanifold_vertices = topo.nonmanifold_vertices
     if res.nonmanifold_vertices:
         probs.append(f"{_plural(res.nonmanifold_vertices, 'non-manifold vertex', 'non-manifold vertices')}")
-    if es.misoriented_edges:
+    if topo.misoriented_edges:
         res.inconsistent_faces = inconsistent_face_count(f, nv)
         n = res.inconsistent_faces
         probs.append(f"{_plural(n, 'face')} wound inconsistently" if n else
-                     f"{_plural(es.misoriented_edges, 'edge')} with inconsistent winding (non-orientable)")
+                     f"{_plural(topo.misoriented_edges, 'edge')} with inconsistent winding (non-orientable)")
     # Per-face geometry once, about the centroid (patient coordinates sit far
     # from the origin): triple products for volumes, cross products for areas.
-    vf = np.where(finite[:, None], v, 0.0)
-    o = vf[used].mean(axis=0) if used.any() else np.zeros(3)
-    a, b, c = vf[f[:, 0]] - o, vf[f[:, 1]] - o, vf[f[:, 2]] - o
-    vol6 = np.einsum("ij,ij->i", a, np.cross(b, c))
-    area2 = np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    # Same criterion as mcube.topology.degenerate_faces (scale from finite vertices).
-    scale = float(np.ptp(v[finite], axis=0).max()) if finite.any() else 0.0
-    rep = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
-    deg = rep | (area2**2 <= (1e-12 * scale * scale) ** 2)
+    # Degenerate: same criterion as mcube.topology.degenerate_faces (scale from finite vertices).
+    o = vu.mean(axis=0) if n_used else np.zeros(3)
+    vol6, area2, deg = _face_geometry(v, f, finite, o, scale)
     res.degenerate_faces = int(deg.sum())
     if res.degenerate_faces:
         probs.append(f"{_plural(res.degenerate_faces, 'degenerate face')}")
-    res.duplicate_faces = duplicate_face_count(f, nv)
+    res.duplicate_faces = topo.duplicate_faces
     if res.duplicate_faces:
         probs.append(f"{_plural(res.duplicate_faces, 'duplicated face')}")
 
     res.volume_mm3 = float(vol6.sum() / 6.0)
     res.area_mm2 = float(area2.sum() / 2.0)
-    n_shells, shell_of_face = face_components(f, nv)
-    res.shells = n_shells
-    bvh = TriangleBVH(v, f)  # shared by the cavity test and the self-intersection test
-    inverted, cavities = _inverted_shells(v, f, vol6, area2, a + o, b + o, c + o, shell_of_face, n_shells, nv, bvh)
-    res.inverted_shells, res.cavities = inverted, cavities
-    if inverted:
-        probs.append("inward-facing (negative volume)" if n_shells == 1
-                     else f"{_plural(inverted, 'inward-facing shell')} (negative volume)")
+    n_shells, shell_of_face = _face_components_kernel(f, nv)
+    res.shells = int(n_shells)
+    bvh = None
+    candidates = _closed_negative_shells(vol6, shell_of_face, n_shells, topo.open_face)
+    if candidates.size:
+        inverted, cavities = candidates.size, 0
+        if n_shells > 1:
+            bvh = TriangleBVH(v, f)  # shared by the cavity test and the self-intersection test
+            cavities = _count_cavities(v, f, area2, shell_of_face, n_shells, candidates, bvh, finite, o)
+            inverted -= cavities
+        res.inverted_shells, res.cavities = inverted, cavities
+        if inverted:
+            probs.append("inward-facing (negative volume)" if n_shells == 1
+                         else f"{_plural(inverted, 'inward-facing shell')} (negative volume)")
 
-    if intersections:
+    if locate:
+        res.bad_faces = deg.copy()
+    if intersections and locate:
+        pairs = np.asarray(self_intersections(v, f, weld=False, bvh=bvh), dtype=np.int64).reshape(-1, 2)
+        res.self_intersections = int(len(pairs))
+        res.bad_faces[pairs.ravel()] = True
+    elif intersections:
         res.self_intersections = count_self_intersections(v, f, weld=False, bvh=bvh)
+    if intersections:
         if res.self_intersections:
             probs.append(f"{_plural(res.self_intersections, 'self-intersecting face pair')}")
     else:
@@ -178,9 +193,332 @@ def _check(mesh: Mesh, intersections: bool) -> CheckResult:
     return res
 
 
+@njit(cache=True)
+def _extents(V, F, finite):
+    """Used finite vertices, their bounding box and count, and the largest
+    side of the finite vertices' box (the degenerate-area scale)."""
+    n = V.shape[0]
+    used = np.zeros(n, dtype=np.bool_)
+    for t in range(F.shape[0]):
+        for q in range(3):
+            used[F[t, q]] = True
+    box = np.empty((2, 3))
+    box[0, :] = np.inf
+    box[1, :] = -np.inf
+    fin = np.empty((2, 3))
+    fin[0, :] = np.inf
+    fin[1, :] = -np.inf
+    n_used = 0
+    for x in range(n):
+        if not finite[x]:
+            used[x] = False
+            continue
+        for k in range(3):
+            fin[0, k] = min(fin[0, k], V[x, k])
+            fin[1, k] = max(fin[1, k], V[x, k])
+        if used[x]:
+            n_used += 1
+            for k in range(3):
+                box[0, k] = min(box[0, k], V[x, k])
+                box[1, k] = max(box[1, k], V[x, k])
+    scale = 0.0
+    for k in range(3):
+        if fin[1, k] >= fin[0, k]:
+            scale = max(scale, fin[1, k] - fin[0, k])
+    return used, box, n_used, scale
+
+
+@njit(cache=True, parallel=True)
+def _face_geometry(V, F, finite, o, scale):
+    """Six times the signed volume of the tetrahedron (o, face) and twice the
+    area of each face (non-finite vertices at 0), and the degenerate mask."""
+    m = F.shape[0]
+    vol6 = np.empty(m)
+    area2 = np.empty(m)
+    deg = np.empty(m, dtype=np.bool_)
+    thr = (1e-12 * scale * scale) ** 2
+    for t in prange(m):
+        i, j, k = F[t, 0], F[t, 1], F[t, 2]
+        ax = (V[i, 0] if finite[i] else 0.0) - o[0]
+        ay = (V[i, 1] if finite[i] else 0.0) - o[1]
+        az = (V[i, 2] if finite[i] else 0.0) - o[2]
+        bx = (V[j, 0] if finite[j] else 0.0) - o[0]
+        by = (V[j, 1] if finite[j] else 0.0) - o[1]
+        bz = (V[j, 2] if finite[j] else 0.0) - o[2]
+        cx = (V[k, 0] if finite[k] else 0.0) - o[0]
+        cy = (V[k, 1] if finite[k] else 0.0) - o[1]
+        cz = (V[k, 2] if finite[k] else 0.0) - o[2]
+        vol6[t] = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)
+        ux, uy, uz = bx - ax, by - ay, bz - az
+        wx, wy, wz = cx - ax, cy - ay, cz - az
+        nx = uy * wz - uz * wy
+        ny = uz * wx - ux * wz
+        nz = ux * wy - uy * wx
+        a2 = np.sqrt(nx * nx + ny * ny + nz * nz)
+        area2[t] = a2
+        deg[t] = i == j or j == k or i == k or a2 * a2 <= thr
+    return vol6, area2, deg
+
+
 # --------------------------------------------------------------------------
-# Topology counts not in mcube.topology (or faster than its general versions)
+# Topology counts (compiled; mcube.topology delegates here)
 # --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TopologyCounts:
+    """Edge, vertex and face counts of one pass (see :func:`topology_counts`)."""
+
+    n_edges: int
+    boundary_edges: int
+    nonmanifold_edges: int
+    misoriented_edges: int
+    nonmanifold_vertices: int
+    duplicate_faces: int
+    #: Faces with a boundary edge (used by no other face).
+    open_face: np.ndarray
+
+
+def topology_counts(faces: np.ndarray, n_vertices: int) -> TopologyCounts:
+    """All edge and vertex topology counts of a triangle mesh in one compiled pass.
+
+    Same definitions as :func:`mcube.topology.edge_stats` (boundary: used by
+    one face; non-manifold: by three or more; misoriented: by two in the
+    same direction), :func:`mcube.topology.nonmanifold_vertices` and
+    :func:`duplicate_face_count`, without sorting the 3M half-edges: the
+    vertex -> corner incidence (CSR) groups them per lower endpoint, where
+    there are ~6. 0.08 s for 848 k faces on two cores (the sort-based
+    versions took 0.29 s together).
+    """
+    f = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
+    nv = int(n_vertices)
+    open_face = np.zeros(f.shape[0], dtype=np.bool_)
+    if f.shape[0] == 0:
+        return TopologyCounts(0, 0, 0, 0, 0, 0, open_face)
+    start, corner, nxt, prv = _corner_csr(f, nv)
+    c = _topology_kernel(nv, start, corner, nxt, prv, open_face)
+    return TopologyCounts(*(int(x) for x in c), open_face)
+
+
+@njit(cache=True)
+def _corner_csr(F, n_vertices):
+    """Vertex -> corner incidence in CSR form, faces ascending per vertex.
+
+    Per corner: ``corner`` (3 t + q), and the next and previous vertex of
+    face t (contiguous, so the per-vertex passes never look F up again).
+    """
+    m = F.shape[0]
+    start = np.zeros(n_vertices + 1, dtype=np.int64)
+    for t in range(m):
+        for q in range(3):
+            start[F[t, q] + 1] += 1
+    for v in range(n_vertices):
+        start[v + 1] += start[v]
+    fill = start[:-1].copy()
+    corner = np.empty(3 * m, dtype=np.int64)
+    nxt = np.empty(3 * m, dtype=np.int64)
+    prv = np.empty(3 * m, dtype=np.int64)
+    for t in range(m):
+        a = F[t, 0]
+        b = F[t, 1]
+        c = F[t, 2]
+        i = fill[a]
+        corner[i] = 3 * t
+        nxt[i] = b
+        prv[i] = c
+        fill[a] = i + 1
+        i = fill[b]
+        corner[i] = 3 * t + 1
+        nxt[i] = c
+        prv[i] = a
+        fill[b] = i + 1
+        i = fill[c]
+        corner[i] = 3 * t + 2
+        nxt[i] = a
+        prv[i] = b
+        fill[c] = i + 1
+    return start, corner, nxt, prv
+
+
+@njit(cache=True, inline="always")
+def _sort_pairs(key, val, n):
+    # Insertion sort of (key, val) by key for the usual ~6-12 entries; argsort for big fans.
+    if n <= 32:
+        for r in range(1, n):
+            kv = key[r]
+            vv = val[r]
+            q = r - 1
+            while q >= 0 and key[q] > kv:
+                key[q + 1] = key[q]
+                val[q + 1] = val[q]
+                q -= 1
+            key[q + 1] = kv
+            val[q + 1] = vv
+    else:
+        srt = np.argsort(key[:n], kind="mergesort")
+        k2 = key[:n][srt]
+        v2 = val[:n][srt]
+        key[:n] = k2
+        val[:n] = v2
+
+
+@njit(cache=True, inline="always")
+def _find(parent, x):
+    while parent[x] != x:
+        parent[x] = parent[parent[x]]
+        x = parent[x]
+    return x
+
+
+@njit(cache=True)
+def _topology_block(v0, v1, n_vertices, start, corner, nxt, prv, open_face, kmax, out):
+    """The per-vertex work of :func:`_topology_kernel` for vertices v0..v1-1.
+
+    At vertex v: the edges whose lower end is v (grouped by the other end:
+    used once = boundary, more than twice = non-manifold, twice in the same
+    direction = misoriented); the faces whose smallest index is v (grouped by
+    the other two: duplicates); the fan of non-degenerate faces, linked
+    across edges through v by a union-find (more than one group: a
+    non-manifold vertex). O(k log k) per vertex of degree k, so huge fans
+    (cone apices) stay cheap.
+    """
+    key = np.empty(2 * kmax + 2, dtype=np.int64)
+    val = np.empty(2 * kmax + 2, dtype=np.int64)
+    key2 = np.empty(kmax + 1, dtype=np.int64)
+    val2 = np.empty(kmax + 1, dtype=np.int64)
+    fk = np.empty(2 * kmax + 2, dtype=np.int64)
+    fv = np.empty(2 * kmax + 2, dtype=np.int64)
+    parent = np.empty(kmax + 1, dtype=np.int64)
+    n_e = n_b = n_nm = n_mis = n_nmv = n_dup = 0
+    for v in range(v0, v1):
+        s0 = start[v]
+        k = start[v + 1] - s0
+        ne = 0  # edges with lower end v: (other end, 2 t + forward)
+        nd = 0  # faces whose smallest index is v: (sorted rest, t)
+        nf = 0  # non-degenerate faces of the fan: other ends per face
+        for x in range(s0, s0 + k):
+            c = corner[x]
+            t = c // 3
+            w = nxt[x]
+            u = prv[x]
+            if v <= w:  # v -> w (a self-loop v -> v is counted here, once)
+                key[ne] = w
+                val[ne] = 2 * t + (1 if v < w else 0)
+                ne += 1
+            if v < u:  # u -> v, seen from the lower end: backward
+                key[ne] = u
+                val[ne] = 2 * t
+                ne += 1
+            if v != w and v != u and w != u:
+                fk[2 * nf] = w
+                fv[2 * nf] = nf
+                fk[2 * nf + 1] = u
+                fv[2 * nf + 1] = nf
+                parent[nf] = nf
+                nf += 1
+                if v < w and v < u:
+                    key2[nd] = min(w, u) * n_vertices + max(w, u)
+                    val2[nd] = t
+                    nd += 1
+            elif v <= w and v <= u:
+                # Degenerate face with smallest index v: counted at one corner only
+                # (the first occurrence of v in the face).
+                q = c - 3 * t
+                first = (q == 0) or (q == 1 and u != v) or (q == 2 and u != v and w != v)
+                if first:
+                    key2[nd] = min(w, u) * n_vertices + max(w, u)
+                    val2[nd] = t
+                    nd += 1
+        _sort_pairs(key, val, ne)
+        r = 0
+        while r < ne:
+            e = r + 1
+            fw = val[r] & 1
+            while e < ne and key[e] == key[r]:
+                fw += val[e] & 1
+                e += 1
+            cnt = e - r
+            n_e += 1
+            if cnt == 1:
+                n_b += 1
+                open_face[val[r] >> 1] = True
+            elif cnt > 2:
+                n_nm += 1
+            elif fw != 1:
+                n_mis += 1
+            r = e
+        if nd > 1:
+            _sort_pairs(key2, val2, nd)
+            for r in range(1, nd):
+                if key2[r] == key2[r - 1]:
+                    n_dup += 1
+        if nf > 1:
+            _sort_pairs(fk, fv, 2 * nf)
+            groups = nf
+            for r in range(1, 2 * nf):
+                if fk[r] != fk[r - 1]:
+                    continue
+                x = _find(parent, fv[r - 1])
+                y = _find(parent, fv[r])
+                if x != y:
+                    parent[max(x, y)] = min(x, y)
+                    groups -= 1
+            if groups > 1:
+                n_nmv += 1
+    out[0] = n_e
+    out[1] = n_b
+    out[2] = n_nm
+    out[3] = n_mis
+    out[4] = n_nmv
+    out[5] = n_dup
+
+
+@njit(cache=True, parallel=True)
+def _topology_kernel(n_vertices, start, corner, nxt, prv, open_face):
+    """Counts (edges, boundary, non-manifold, misoriented edges, non-manifold
+    vertices, duplicate faces), vertex blocks in parallel; marks in
+    ``open_face`` the face of every boundary edge."""
+    kmax = 0
+    for v in range(n_vertices):
+        kmax = max(kmax, start[v + 1] - start[v])
+    n_chunks = 16
+    per = (n_vertices + n_chunks - 1) // n_chunks
+    acc = np.zeros((n_chunks, 6), dtype=np.int64)
+    for ch in prange(n_chunks):
+        _topology_block(ch * per, min((ch + 1) * per, n_vertices), n_vertices, start, corner, nxt, prv,
+                        open_face, kmax, acc[ch])
+    return acc.sum(axis=0)
+
+
+@njit(cache=True)
+def _face_components_kernel(F, n_vertices):
+    """Components of faces sharing a vertex: union-find over vertices (the lower root wins).
+
+    Labels follow each component's lowest vertex index, the order of
+    scipy.sparse.csgraph's labels renumbered to the components holding faces.
+    """
+    parent = np.arange(n_vertices)
+    for t in range(F.shape[0]):
+        for q in range(2):
+            x = _find(parent, F[t, q])
+            y = _find(parent, F[t, q + 1])
+            if x < y:
+                parent[y] = x
+            elif y < x:
+                parent[x] = y
+    lab = np.full(n_vertices, -1, dtype=np.int64)
+    m = F.shape[0]
+    for t in range(m):
+        lab[_find(parent, F[t, 0])] = 0
+    n = 0
+    for v in range(n_vertices):
+        if lab[v] == 0:
+            lab[v] = n
+            n += 1
+    out = np.empty(m, dtype=np.int64)
+    for t in range(m):
+        out[t] = lab[_find(parent, F[t, 0])]
+    return n, out
 
 
 def boundary_loops(faces: np.ndarray, n_vertices: int) -> int:
@@ -212,103 +550,9 @@ def duplicate_face_count(faces: np.ndarray, n_vertices: int) -> int:
     return int(faces.shape[0] - np.unique(s, axis=0).shape[0])
 
 
-@njit(cache=True)
-def _nonmanifold_vertices_kernel(F, n_vertices):
-    """Vertices whose incident faces split into more than one edge-connected fan.
-
-    Per vertex, faces are linked when they share an edge through the vertex
-    (same other endpoint); a manifold vertex has one group. O(k log k) per
-    vertex of degree k, so huge fans (cone apices) stay cheap.
-    """
-    m = F.shape[0]
-    deg = np.zeros(n_vertices + 1, dtype=np.int64)
-    for t in range(m):
-        a, b, c = F[t, 0], F[t, 1], F[t, 2]
-        if a == b or b == c or a == c:
-            continue  # degenerate index triples have no fan to speak of
-        deg[a + 1] += 1
-        deg[b + 1] += 1
-        deg[c + 1] += 1
-    start = np.cumsum(deg)
-    fill = start[:-1].copy()
-    inc = np.empty(start[-1], dtype=np.int64)
-    for t in range(m):
-        a, b, c = F[t, 0], F[t, 1], F[t, 2]
-        if a == b or b == c or a == c:
-            continue
-        for v in (a, b, c):
-            inc[fill[v]] = t
-            fill[v] += 1
-    kmax = 0
-    for v in range(n_vertices):
-        kmax = max(kmax, start[v + 1] - start[v])
-    other = np.empty(2 * kmax, dtype=np.int64)
-    owner = np.empty(2 * kmax, dtype=np.int64)
-    parent = np.empty(kmax, dtype=np.int64)
-    bad = 0
-    for v in range(n_vertices):
-        s0 = start[v]
-        k = start[v + 1] - s0
-        if k < 2:
-            continue
-        for x in range(k):
-            t = inc[s0 + x]
-            n = 0
-            for q in range(3):
-                w = F[t, q]
-                if w != v:
-                    other[2 * x + n] = w
-                    owner[2 * x + n] = x
-                    n += 1
-            parent[x] = x
-        # Sort (other, owner) by other. Insertion sort for the usual ~6-face
-        # fans (np.argsort's allocation per vertex costs more than the sort),
-        # argsort for big fans (cone apices) to stay O(k log k).
-        if k <= 32:
-            for r in range(1, 2 * k):
-                ov = other[r]
-                ow = owner[r]
-                q = r - 1
-                while q >= 0 and other[q] > ov:
-                    other[q + 1] = other[q]
-                    owner[q + 1] = owner[q]
-                    q -= 1
-                other[q + 1] = ov
-                owner[q + 1] = ow
-        else:
-            srt = np.argsort(other[: 2 * k], kind="mergesort")
-            o2 = other[: 2 * k][srt]
-            w2 = owner[: 2 * k][srt]
-            other[: 2 * k] = o2
-            owner[: 2 * k] = w2
-        for r in range(1, 2 * k):
-            i = r - 1
-            j = r
-            if other[i] != other[j]:
-                continue
-            # union(owner[i], owner[j])
-            x = owner[i]
-            while parent[x] != x:
-                parent[x] = parent[parent[x]]
-                x = parent[x]
-            y = owner[j]
-            while parent[y] != y:
-                parent[y] = parent[parent[y]]
-                y = parent[y]
-            if x != y:
-                parent[max(x, y)] = min(x, y)
-        roots = 0
-        for x in range(k):
-            if parent[x] == x:
-                roots += 1
-        if roots > 1:
-            bad += 1
-    return bad
-
-
 def nonmanifold_vertex_count(faces: np.ndarray, n_vertices: int) -> int:
-    """Same count as :func:`mcube.topology.nonmanifold_vertices`, ~20x faster on big meshes."""
-    return int(_nonmanifold_vertices_kernel(np.ascontiguousarray(faces, dtype=np.int64), int(n_vertices)))
+    """Vertices whose incident (non-degenerate) faces split into more than one edge-connected fan."""
+    return topology_counts(faces, n_vertices).nonmanifold_vertices
 
 
 def inconsistent_face_count(faces: np.ndarray, n_vertices: int) -> int:
@@ -360,44 +604,48 @@ def inconsistent_face_count(faces: np.ndarray, n_vertices: int) -> int:
     return total
 
 
-def _inverted_shells(v, f, vol6, area2, a, b, c, shell_of_face, n_shells, n_vertices, bvh) -> tuple[int, int]:
-    """(inward-facing shells that are not cavities, cavity shells).
+def _closed_negative_shells(vol6, shell_of_face, n_shells, open_face) -> np.ndarray:
+    """Labels of the closed shells with negative signed volume.
+
+    Open shells (a face with a boundary edge) have no meaningful volume sign
+    and are left to the "open edges" problem.
+    """
+    shell_vol = np.bincount(shell_of_face, weights=vol6, minlength=n_shells) / 6.0
+    if not np.any(shell_vol < 0):
+        return np.zeros(0, dtype=np.int64)
+    open_shell = np.zeros(n_shells, dtype=bool)
+    open_shell[shell_of_face[open_face]] = True
+    return np.flatnonzero((shell_vol < 0) & ~open_shell)
+
+
+@njit(cache=True)
+def _largest_face_per_shell(area2, shell_of_face, n_shells):
+    """Index of the largest face of each shell (ties: the last; NaN counts as largest, as in a sort)."""
+    best = np.full(n_shells, -1, dtype=np.int64)
+    for t in range(area2.shape[0]):
+        s = shell_of_face[t]
+        b = best[s]
+        if b < 0 or np.isnan(area2[t]) or (not np.isnan(area2[b]) and area2[t] >= area2[b]):
+            best[s] = t
+    return best
+
+
+def _count_cavities(v, f, area2, shell_of_face, n_shells, neg, bvh, finite, o) -> int:
+    """How many of the closed inward-facing shells ``neg`` are cavity walls.
 
     A closed shell with negative signed volume is a cavity wall when it lies
     inside the rest of the mesh (winding number >= 1 there, by ray casting),
-    and an inside-out body otherwise. Open shells have no meaningful volume
-    sign and are left to the "open edges" problem.
+    and an inside-out body otherwise. The winding number of the *other*
+    shells is constant on a shell that does not cross them, so the centroid
+    of its largest face is a fine probe.
     """
-    from .topology import directed_edges
-
-    shell_vol = np.bincount(shell_of_face, weights=vol6, minlength=n_shells) / 6.0
-    if not np.any(shell_vol < 0):
-        return 0, 0
-    # Shell closedness: a shell with a boundary edge (used by one face) is open.
-    he = directed_edges(f)
-    key = np.minimum(he[:, 0], he[:, 1]) * np.int64(n_vertices) + np.maximum(he[:, 0], he[:, 1])
-    order = np.argsort(key, kind="stable")
-    ks = key[order]
-    single = np.ones(ks.size, dtype=bool)
-    single[1:] &= ks[1:] != ks[:-1]
-    single[:-1] &= ks[:-1] != ks[1:]
-    open_shell = np.zeros(n_shells, dtype=bool)
-    open_shell[np.tile(shell_of_face, 3)[order[single]]] = True
-    neg = np.flatnonzero((shell_vol < 0) & ~open_shell)
-    if neg.size == 0:
-        return 0, 0
-    if n_shells == 1:
-        return 1, 0
-    # The winding number of the *other* shells is constant on a shell that
-    # does not cross them, so the centroid of its largest face is a fine probe.
-    order = np.lexsort((area2, shell_of_face))
-    last = np.r_[np.flatnonzero(np.diff(shell_of_face[order])), order.size - 1]
-    best = order[last]  # largest face of each shell, shells in label order
+    best = _largest_face_per_shell(area2, shell_of_face, n_shells)
     k = best[neg]
-    probes = (a[k] + b[k] + c[k]) / 3.0
+    # Centroids as the face geometry saw them (about o, non-finite vertices at 0).
+    vf = [np.where(finite[f[k, q], None], v[f[k, q]], 0.0) - o + o for q in range(3)]
+    probes = (vf[0] + vf[1] + vf[2]) / 3.0
     wn = winding_numbers(v, f, probes, shell_of_face=shell_of_face, probe_shells=neg, bvh=bvh)
-    cav = int(np.count_nonzero(wn >= 1))
-    return int(neg.size - cav), cav
+    return int(np.count_nonzero(wn >= 1))
 
 
 @njit(cache=True)
@@ -415,6 +663,11 @@ def _ray_winding(V, F, NB, logp, leaf, shell, own, p, d):
     while top > 0:
         top -= 1
         n = stack[top]
+        if NB[n, 0] > NB[n, 3]:
+            # An empty subtree (inverted box): the slab test below would pass
+            # it (both slab ends swap to +-inf) and the ray would walk every
+            # empty leaf under it - 49 k of them for some probes of the CT.
+            continue
         # Slab test of the ray against the node box.
         tmin = 0.0
         tmax = np.inf
@@ -463,6 +716,24 @@ def _ray_winding(V, F, NB, logp, leaf, shell, own, p, d):
     return w
 
 
+@njit(cache=True, parallel=True)
+def _winding_kernel(V, F, NB, logp, leaf, shell, own, P, dirs):
+    """Median of the three rays' winding numbers per probe, probes in parallel.
+
+    The third ray is cast only when the first two disagree (the median of
+    three equals two that agree)."""
+    out = np.empty(P.shape[0], dtype=np.int64)
+    for n in prange(P.shape[0]):
+        w0 = _ray_winding(V, F, NB, logp, leaf, shell, own[n], P[n], dirs[0])
+        w1 = _ray_winding(V, F, NB, logp, leaf, shell, own[n], P[n], dirs[1])
+        if w0 == w1:
+            out[n] = w0
+        else:
+            w2 = _ray_winding(V, F, NB, logp, leaf, shell, own[n], P[n], dirs[2])
+            out[n] = max(min(w0, w1), min(max(w0, w1), w2))
+    return out
+
+
 def winding_numbers(vertices, faces, points, *, shell_of_face=None, probe_shells=None, bvh=None) -> np.ndarray:
     """Winding number of the mesh around each point, by ray casting (3 rays, median).
 
@@ -477,18 +748,14 @@ def winding_numbers(vertices, faces, points, *, shell_of_face=None, probe_shells
 
     if bvh is None:
         bvh = TriangleBVH(vertices, faces)
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
     if shell_of_face is None or probe_shells is None:
         shell = np.zeros(len(faces), dtype=np.int64)
         own = np.full(len(pts), -1, dtype=np.int64)
     else:
         shell = np.ascontiguousarray(np.asarray(shell_of_face, dtype=np.int64)[bvh.order])
-        own = np.asarray(probe_shells, dtype=np.int64)
+        own = np.ascontiguousarray(probe_shells, dtype=np.int64)
     dirs = np.array([[0.5773, 0.5774, 0.5775], [-0.6, 0.3001, 0.7416], [0.2673, -0.8018, 0.5347]])
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     v = np.ascontiguousarray(vertices, dtype=np.float64)
-    out = np.empty(len(pts), dtype=np.int64)
-    for n, p in enumerate(pts):  # per probe point (one per inward shell), not per face
-        w = [_ray_winding(v, bvh.faces, bvh.node_box, bvh.log2_leaves, LEAF, shell, own[n], p, d) for d in dirs]
-        out[n] = int(np.median(w))
-    return out
+    return _winding_kernel(v, bvh.faces, bvh.node_box, bvh.log2_leaves, LEAF, shell, own, pts, dirs)

@@ -366,6 +366,9 @@ def main(argv: list[str] | None = None) -> None:
         exc.show()
         sys.exit(2)
     except (KeyboardInterrupt, click.exceptions.Abort):
+        from .io.atomic import remove_partial_outputs
+
+        remove_partial_outputs()
         sys.stderr.write("mcube: interrupted; partial outputs removed\n")
         sys.exit(130)
     except MemoryError:
@@ -383,5 +386,8 @@ def main(argv: list[str] | None = None) -> None:
     if code == 130:
         # Typer (>= 0.16) turns KeyboardInterrupt - so also our SIGTERM - into a
         # returned 130 instead of raising it: say so, as for the raised case.
+        from .io.atomic import remove_partial_outputs
+
+        remove_partial_outputs()
         sys.stderr.write("mcube: interrupted; partial outputs removed\n")
     sys.exit(code if isinstance(code, int) else 0)

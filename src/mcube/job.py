@@ -99,7 +99,6 @@ def run_extract(input_path: str | Path, output: str | Path | None, opts: Extract
                 report: str | Path | None = None, overwrite: bool = False, fmt: str = ".stl") -> dict:
     """Run one extract job and return its report (also written to disk)."""
     from .io.load import load_volume
-    from .io.mesh_write import write_mesh
 
     t_start = time.perf_counter()
     input_path = Path(input_path)
@@ -121,9 +120,18 @@ def run_extract(input_path: str | Path, output: str | Path | None, opts: Extract
     if label_targets and len(label_targets) == len(targets):
         results = mesh_labels(volume, targets, opts)
         targets = []
-    for tgt in targets:
+    label_targets = None
+    # From here on the report needs only the header: the voxels can go as soon
+    # as the (last) structure using them is extracted, before the mesh stages
+    # (peak memory is then the larger of the two, not their sum).
+    header = _header(volume)
+    pending, targets = targets, [Target(_header(t.volume), t.iso, t.inside, t.label, t.name, t.color, t.report_label)
+                                 for t in targets]
+    volume = None
+    while pending:
+        tgt = pending.pop(0)
         try:
-            results.append(mesh_one(tgt, opts))
+            results.append(mesh_one(tgt, opts, release=True))
         except EmptyResultError as exc:
             if not multi:
                 raise
@@ -139,11 +147,11 @@ def run_extract(input_path: str | Path, output: str | Path | None, opts: Extract
             r = bad[0]
             who = f"{r.report.get('name')}: " if multi else ""
             raise ValidationError(f"{who}mesh is not print-ready ({'; '.join(r.report['problems'])}); nothing written")
-    meshes = [_final_space(r.mesh, opts, volume) for r in good]
+    meshes = [_final_space(r.mesh, opts) for r in good]
     planned = [p for p in _planned_files(plan, targets) if not p.exists()]
     try:
         written = _write_meshes(plan, meshes, good, opts)
-        rep = _report(input_path, volume, opts, results, written, load_s, time.perf_counter() - t_start, multi)
+        rep = _report(input_path, header, opts, results, written, load_s, time.perf_counter() - t_start, multi)
         atomic_write_text(plan.report_path, json.dumps(rep, indent=2, default=_json_default) + "\n")
     except BaseException:
         # A failed or interrupted job leaves no outputs: the meshes already
@@ -182,7 +190,14 @@ def _unique_safe(names, safe_filename):
     return out
 
 
-def _final_space(mesh: Mesh, opts: ExtractOptions, volume) -> Mesh:
+def _header(volume):
+    """The volume (or list of volumes) without its voxels: geometry, kind and metadata."""
+    if isinstance(volume, list):
+        return [_header(v) for v in volume]
+    return volume.with_data(np.broadcast_to(np.zeros((), volume.data.dtype), volume.data.shape))
+
+
+def _final_space(mesh: Mesh, opts: ExtractOptions) -> Mesh:
     if opts.center:
         lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
         shift = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])

@@ -52,7 +52,7 @@ class ExtractOptions:
     center: bool = False
     strict: bool = False
     normals: str = "mesh"  # "mesh" | "gradient" | "none"
-    engine: str = "skimage"
+    engine: str = "fast"  # mcube's numba marching cubes; "skimage" for scikit-image's Lewiner
     deviation: bool = True  # report max/mean deviation from the raw surface
 
     @classmethod

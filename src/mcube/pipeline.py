@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from .errors import EmptyResultError, UsageError, ValidationError
+from .errors import EmptyResultError
 from .model import Mesh, Volume
 from .options import ExtractOptions
 
@@ -66,26 +66,36 @@ def stage_record(name: str, t0: float, mesh: Mesh) -> dict:
 
 
 def inside_voxel_count(volume: Volume, iso: float, inside: str, label: int | None) -> int:
+    """Voxels inside the surface, counted slab by slab (no whole-volume mask)."""
     from .stages.extract import tie_free_level
 
-    if label is not None:
-        return int(np.count_nonzero(volume.data == label))
-    level = tie_free_level(volume.data, iso, inside)
-    return int(np.count_nonzero(volume.data > level if inside == "above" else volume.data < level))
+    data = volume.data
+    if label is None:
+        level = tie_free_level(data, iso, inside)
+    step = max(1, (1 << 24) // max(data.shape[0] * data.shape[1], 1))  # ~16 M voxels per slab
+    n = 0
+    for k in range(0, data.shape[2], step):
+        slab = data[:, :, k:k + step]
+        if label is not None:
+            n += int(np.count_nonzero(slab == label))
+        else:
+            n += int(np.count_nonzero(slab > level if inside == "above" else slab < level))
+    return n
 
 
 def process_mesh(mesh: Mesh, opts: ExtractOptions, *, label_map: bool = False
-                 ) -> tuple[Mesh, list[dict], list[str], Mesh]:
+                 ) -> tuple[Mesh, list[dict], list[str], Mesh, object]:
     """Run cleanup, smoothing and decimation on an extracted surface.
 
-    Returns the final mesh, stage records, warnings, and the reference the
-    deviation is measured against: the surface after cleanup (components the
-    user asked to drop are not a deviation), before smoothing.
+    Returns the final mesh, stage records, warnings, the reference the
+    deviation is measured against (the surface after cleanup: components the
+    user asked to drop are not a deviation), and the final mesh's
+    print-readiness check when the guarded stages already ran it (else None).
     """
     stages: list[dict] = []
     warnings: list[str] = []
     if opts.raw:
-        return mesh, stages, warnings, mesh
+        return mesh, stages, warnings, mesh, None
     if opts.keep_largest or opts.min_volume_mm3 > 0:
         from .stages.clean import remove_components
 
@@ -98,74 +108,28 @@ def process_mesh(mesh: Mesh, opts: ExtractOptions, *, label_map: bool = False
             )
     reference = mesh
     iterations = opts.smooth_iterations(label_map)
-    if iterations > 0:
-        from .stages.smooth import taubin
-
-        from .stages.guard import repair_moved_vertices
-
-        t0 = time.perf_counter()
-        smoothed = taubin(mesh, iterations, pass_band=opts.pass_band)
-        smoothed, n_back = repair_moved_vertices(mesh, smoothed)
-        mesh = smoothed
-        rec = stage_record("smooth", t0, mesh)
-        rec["vertices_restored"] = n_back
-        stages.append(rec)
+    decimation = None
     if opts.decimate > 0 or opts.target_faces or opts.max_error_mm:
-        from .stages.decimate import decimate
+        decimation = {"reduction": opts.decimate, "target_faces": opts.target_faces,
+                      "max_error_mm": opts.max_error_mm}
+    if iterations <= 0 and decimation is None:
+        return mesh, stages, warnings, reference, None
+    from .stages.guard import smooth_and_decimate
 
-        t0 = time.perf_counter()
-        out = decimate(
-            mesh,
-            reduction=opts.decimate,
-            target_faces=opts.target_faces,
-            max_error_mm=opts.max_error_mm,
-        )
-        decimated, dec_warn = _unpack_decimation(out)
-        warnings += dec_warn
-        decimated, note = _verified_decimation(mesh, decimated, opts)
-        if note:
-            warnings.append(note)
-        mesh = decimated
-        stages.append(stage_record("decimate", t0, mesh))
-    return mesh, stages, warnings, reference
+    g = smooth_and_decimate(mesh, smooth_iterations=iterations, pass_band=opts.pass_band, decimation=decimation)
+    stages += g.stages
+    warnings += g.warnings
+    g.check.seconds = round(g.check_seconds, 4)
+    return g.mesh, stages, warnings, reference, g.check
 
 
-def _verified_decimation(before: Mesh, after: Mesh, opts: ExtractOptions) -> tuple[Mesh, str | None]:
-    """Keep a decimation only if it left the surface whole; else retry gentler, else skip.
+def mesh_one(target: Target, opts: ExtractOptions, *, release: bool = False) -> Result:
+    """Extract, post-process, validate and measure one structure.
 
-    Quadric collapses can make faces cross on thin bone (measured: 8 crossing
-    pairs on the pancreas CT at 50 %); a mesh that claims to be print-ready must
-    not, so we verify with the full check and back off.
+    ``release=True`` drops ``target.volume`` once the surface is extracted, so
+    a caller that holds no other reference frees the voxels before the mesh
+    stages run (the job runner does; peak memory is then volume or mesh, not both).
     """
-    from .stages.decimate import decimate
-    from .stages.guard import surface_ok
-
-    if not surface_ok(before) or surface_ok(after):
-        return after, None
-    reduction = opts.decimate or (1.0 - (opts.target_faces or before.n_faces) / max(before.n_faces, 1))
-    for factor in (0.5, 0.25):
-        r = reduction * factor
-        if r < 0.05:
-            break
-        trial, _ = _unpack_decimation(decimate(before, reduction=r, max_error_mm=opts.max_error_mm))
-        if surface_ok(trial):
-            return trial, (f"decimation to {reduction:.0%} made crossing or degenerate faces; "
-                           f"used {r:.0%} instead")
-    return before, f"decimation to {reduction:.0%} could not keep the surface whole; left undecimated"
-
-
-def _unpack_decimation(out) -> tuple[Mesh, list[str]]:
-    if isinstance(out, Mesh):
-        return out, list(getattr(out, "warnings", []) or [])
-    mesh = getattr(out, "mesh", None)
-    if mesh is None:
-        mesh, info = out
-        return mesh, list(getattr(info, "warnings", []) or [])
-    return mesh, list(getattr(out, "warnings", []) or [])
-
-
-def mesh_one(target: Target, opts: ExtractOptions) -> Result:
-    """Extract, post-process, validate and measure one structure."""
     from .stages.extract import extract_surface, resolve_iso
 
     vol = target.volume
@@ -184,10 +148,11 @@ def mesh_one(target: Target, opts: ExtractOptions) -> Result:
     field = None
     if opts.normals == "gradient":
         field = vol if label is None else vol.with_data((vol.data == label).view(np.uint8), kind="mask")
-    extra = {"material_volume_mm3": None} if opts.hollow_mm else {}
+    voxel_volume = None if voxels is None else voxels * vol.voxel_volume_mm3
+    if release:
+        target.volume = vol = None
     res = finish_mesh(raw, stages, opts, target=target, iso=iso, inside=inside,
-                      voxel_volume_mm3=None if voxels is None else voxels * vol.voxel_volume_mm3,
-                      normals_field=field)
+                      voxel_volume_mm3=voxel_volume, normals_field=field)
     if opts.hollow_mm:
         res.report["material_volume_mm3"] = res.report["volume_mm3"]
     return res
@@ -197,12 +162,13 @@ def mesh_labels(volume: Volume, targets: list[Target], opts: ExtractOptions) -> 
     """All labels of one label map: one locating pass, per-label crops, parallel extraction."""
     from .stages.labels_extract import extract_labels
 
-    if opts.fill_holes or opts.hollow_mm or opts.engine != "skimage":
+    if opts.fill_holes or opts.hollow_mm:
         return [mesh_one(t, opts) for t in targets]  # mask-level stages work per label
     by_label = {t.label: t for t in targets}
     t0 = time.perf_counter()
     sigma = 0.0 if opts.raw else opts.mask_smooth_mm
-    found = extract_labels(volume, list(by_label), smooth_mask_sigma_mm=sigma, preserve_volume=not opts.raw)
+    found = extract_labels(volume, list(by_label), smooth_mask_sigma_mm=sigma, preserve_volume=not opts.raw,
+                           engine=opts.engine)
     per_label_s = (time.perf_counter() - t0) / max(len(found), 1)
     results = []
     for lm in found:
@@ -228,7 +194,7 @@ def finish_mesh(raw: Mesh, stages: list[dict], opts: ExtractOptions, *, target: 
     from .check import check_mesh
     from .stages.measure import measure
 
-    mesh, post, warnings, reference = process_mesh(raw, opts, label_map=label_map)
+    mesh, post, warnings, reference, chk = process_mesh(raw, opts, label_map=label_map)
     stages = stages + post
     shown = target.label if target.label is not None else target.report_label
     mesh = mesh.copy_with(label=shown, name=target.name, color=target.color)
@@ -241,7 +207,10 @@ def finish_mesh(raw: Mesh, stages: list[dict], opts: ExtractOptions, *, target: 
 
         mesh.normals = mesh_normals(mesh)
     t0 = time.perf_counter()
-    chk = check_mesh(mesh)
+    if chk is None:  # the guarded stages did not run: validate here
+        chk = check_mesh(mesh)
+    else:
+        t0 -= chk.seconds
     rep = measure(mesh, chk)
     rep["print_ready"] = chk.print_ready
     rep["problems"] = list(chk.problems)

@@ -46,6 +46,14 @@ tolerances relative to the pair's longest edge ``L``:
 So contacts closer than about ``1e-9 L`` may be reported as intersections,
 and crossings deeper than that are found; it is not exact-arithmetic robust in
 between. Tested against a linear-programming reference on random pairs.
+
+Incremental use
+---------------
+``self_intersections(V, F, among=faces, bvh=bvh)`` returns exactly the pairs
+of the full result that involve one of ``faces``, searching the tree from
+those faces only (a guard re-checking what it touched). On the 848 k-face
+CT surface the full search is ~5.5 M narrow-phase tests, three quarters of
+them neighbours sharing one vertex; the BVH build is ~0.2 s of CPU.
 """
 from __future__ import annotations
 
@@ -65,70 +73,109 @@ _O3D_ERR = 7.771561172376103e-16 * 1.0000001
 def canonical_vertex_ids(vertices: np.ndarray) -> np.ndarray:
     """Map each vertex to the smallest index of a vertex at the identical position.
 
-    Rows are grouped by a 64-bit hash of their bit patterns (one argsort, 10x
-    faster than a 3-key lexsort) and then compared exactly, so a hash
-    collision can only fail to merge two coincident vertices, never merge
-    two distinct ones.
+    One pass through an open-addressing hash table keyed by the coordinates'
+    bit patterns (O(N); a hash-and-argsort took 4x longer on 424 k vertices).
+    Candidates are compared exactly, so a hash collision never merges two
+    distinct vertices; -0.0 equals 0.0 and NaN matches nothing.
     """
-    v = np.ascontiguousarray(vertices, dtype=np.float64)
-    n = v.shape[0]
-    if n == 0:
+    v = np.ascontiguousarray(vertices, dtype=np.float64).reshape(-1, 3)
+    if v.shape[0] == 0:
         return np.zeros(0, dtype=np.int64)
     bits = (v + 0.0).view(np.uint64)  # + 0.0 turns -0.0 into 0.0
-    h = (bits[:, 0] * np.uint64(0x9E3779B97F4A7C15)) ^ (bits[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F))
-    h ^= bits[:, 2] * np.uint64(0x165667B19E3779F9)
-    order = np.argsort(h, kind="stable")
-    vs = v[order]
-    same = np.all(vs[1:] == vs[:-1], axis=1)
-    if not same.any():
-        return np.arange(n, dtype=np.int64)
-    new = np.r_[True, ~same]
-    group = np.cumsum(new) - 1
-    # The representative of a group: its smallest original index (stable sort: the first).
-    rep = order[np.flatnonzero(new)]
-    out = np.empty(n, dtype=np.int64)
-    out[order] = rep[group]
-    return out
+    return _canonical_kernel(v, bits)
 
 
 @njit(cache=True)
+def _canonical_kernel(V, bits):
+    n = V.shape[0]
+    cap = 1
+    while cap < 2 * n:
+        cap *= 2
+    mask = np.uint64(cap - 1)
+    table = np.full(cap, -1, dtype=np.int64)
+    out = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        h = ((bits[i, 0] * np.uint64(0x9E3779B97F4A7C15)) ^ (bits[i, 1] * np.uint64(0xC2B2AE3D27D4EB4F))
+             ^ (bits[i, 2] * np.uint64(0x165667B19E3779F9)))
+        h ^= h >> np.uint64(31)
+        slot = h & mask
+        rep = i
+        while True:
+            j = table[slot]
+            if j < 0:
+                table[slot] = i
+                break
+            if V[j, 0] == V[i, 0] and V[j, 1] == V[i, 1] and V[j, 2] == V[i, 2]:
+                rep = j  # the first inserted, so the smallest index
+                break
+            slot = (slot + np.uint64(1)) & mask
+        out[i] = rep
+    return out
+
+
+@njit(cache=True, parallel=True)
 def _boxes_and_centroids(V, F):
+    """Triangle boxes and rows (centroid x, y, z, face id) for the kd ordering.
+
+    Non-finite centroids become 0 (they would break the selection's comparisons).
+    """
     m = F.shape[0]
     lo = np.empty((m, 3))
     hi = np.empty((m, 3))
-    cen = np.empty((m, 3))
-    for t in range(m):
+    P = np.empty((m, 4))
+    for t in prange(m):
         for k in range(3):
             a = V[F[t, 0], k]
             b = V[F[t, 1], k]
             c = V[F[t, 2], k]
             lo[t, k] = min(a, min(b, c))
             hi[t, k] = max(a, max(b, c))
-            cen[t, k] = (a + b + c) / 3.0
-    return lo, hi, cen
+            x = (a + b + c) / 3.0
+            P[t, k] = x if np.isfinite(x) else 0.0
+        P[t, 3] = t
+    return lo, hi, P
+
+
+#: Sample size for the selection's pivot on large ranges.
+_SAMPLE = 63
 
 
 @njit(cache=True)
-def _select(idx, key, s, e, k):
-    """Reorder idx[s:e] so its k smallest keys come first (Hoare quickselect, median-of-3)."""
+def _select_rows(P, s, e, k, ax):
+    """Reorder rows P[s:e] so the k smallest values of column ax come first (Hoare quickselect, median-of-3).
+
+    Rows move with their keys: every pass reads memory in order (indirect
+    keys through an index array cost cache misses at every comparison).
+    """
     lo = s
     hi = e - 1
     target = s + k
+    sample = np.empty(_SAMPLE)
     while hi > lo:
-        mid = (lo + hi) // 2
-        a, b, c = key[idx[lo]], key[idx[mid]], key[idx[hi]]
-        pivot = max(min(a, b), min(max(a, b), c))
+        n = hi - lo + 1
+        if n > 32 * _SAMPLE:
+            # Pivot from an evenly spaced sample at the target's rank: one pass
+            # then leaves a few percent of the range (median-of-3 needs ~3).
+            for q in range(_SAMPLE):
+                sample[q] = P[lo + (q * (n - 1)) // (_SAMPLE - 1), ax]
+            sample.sort()
+            pivot = sample[min(_SAMPLE - 1, ((target - lo) * _SAMPLE) // n)]
+        else:
+            mid = (lo + hi) // 2
+            a, b, c = P[lo, ax], P[mid, ax], P[hi, ax]
+            pivot = max(min(a, b), min(max(a, b), c))
         i = lo
         j = hi
         while i <= j:
-            while key[idx[i]] < pivot:
+            while P[i, ax] < pivot:
                 i += 1
-            while key[idx[j]] > pivot:
+            while P[j, ax] > pivot:
                 j -= 1
             if i <= j:
-                tmp = idx[i]
-                idx[i] = idx[j]
-                idx[j] = tmp
+                for q in range(4):
+                    tmp = P[i, q]
+                    P[i, q] = P[j, q]
+                    P[j, q] = tmp
                 i += 1
                 j -= 1
         if target <= j:
@@ -140,18 +187,17 @@ def _select(idx, key, s, e, k):
 
 
 @njit(cache=True, parallel=True)
-def _kd_order(cen, logp):
+def _kd_order(P, logp):
     """Order triangles by recursive median splits along the widest centroid extent.
 
-    Node ranges of the implicit complete tree (capacity P*LEAF slots, halved
-    at each level) are filled left first, so real triangles stay contiguous
-    and every node is a kd-tree cell: tight boxes. (A Morton order split at
-    index medians gave leaf boxes up to 155 mm wide on a 187 mm mesh and 725
-    node visits per nearest-point query.)
+    ``P``: rows (centroid, face id), reordered in place. Node ranges of the
+    implicit complete tree (capacity P*LEAF slots, halved at each level) are
+    filled left first, so real triangles stay contiguous and every node is a
+    kd-tree cell: tight boxes. (A Morton order split at index medians gave
+    leaf boxes up to 155 mm wide on a 187 mm mesh and 725 node visits per
+    nearest-point query.) Returns sorted position -> face id.
     """
-    m = cen.shape[0]
-    idx = np.arange(m)
-    key = np.empty(m)
+    m = P.shape[0]
     starts = np.zeros(1, dtype=np.int64)
     ends = np.full(1, m, dtype=np.int64)
     cap = (1 << logp) * LEAF
@@ -165,25 +211,21 @@ def _kd_order(cen, logp):
             e = ends[r]
             k = min(e - s, half)
             if k < e - s:
-                # Widest axis of the centroids in this cell (one pass).
                 x0 = y0 = z0 = np.inf
                 x1 = y1 = z1 = -np.inf
                 for i in range(s, e):
-                    t = idx[i]
-                    x0 = min(x0, cen[t, 0])
-                    x1 = max(x1, cen[t, 0])
-                    y0 = min(y0, cen[t, 1])
-                    y1 = max(y1, cen[t, 1])
-                    z0 = min(z0, cen[t, 2])
-                    z1 = max(z1, cen[t, 2])
+                    x0 = min(x0, P[i, 0])
+                    x1 = max(x1, P[i, 0])
+                    y0 = min(y0, P[i, 1])
+                    y1 = max(y1, P[i, 1])
+                    z0 = min(z0, P[i, 2])
+                    z1 = max(z1, P[i, 2])
                 ax = 0
                 if y1 - y0 > x1 - x0 and y1 - y0 >= z1 - z0:
                     ax = 1
                 elif z1 - z0 > x1 - x0 and z1 - z0 > y1 - y0:
                     ax = 2
-                for i in range(s, e):
-                    key[idx[i]] = cen[idx[i], ax]
-                _select(idx, key, s, e, k)
+                _select_rows(P, s, e, k, ax)
             ns[2 * r] = s
             ne[2 * r] = s + k
             ns[2 * r + 1] = s + k
@@ -191,34 +233,44 @@ def _kd_order(cen, logp):
         starts = ns
         ends = ne
         cap = half
-    return idx
+    order = np.empty(m, dtype=np.int64)
+    for i in prange(m):
+        order[i] = np.int64(P[i, 3])
+    return order
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def _build_nodes(lo, hi, F, order, logp):
     """Sorted faces, interleaved (lo, hi) boxes and node boxes of the implicit complete tree."""
     m = order.shape[0]
     p = 1 << logp
     fs = np.empty((m, 3), dtype=np.int64)
     tb = np.empty((m, 6))
-    for i in range(m):
+    for i in prange(m):
         t = order[i]
         for k in range(3):
             fs[i, k] = F[t, k]
             tb[i, k] = lo[t, k]
             tb[i, k + 3] = hi[t, k]
     nb = np.empty((2 * p, 6))
-    nb[:, :3] = np.inf
-    nb[:, 3:] = -np.inf
-    for i in range(m):
-        n = p + i // LEAF
+    for n in prange(p, 2 * p):  # leaves
         for k in range(3):
-            nb[n, k] = min(nb[n, k], tb[i, k])
-            nb[n, k + 3] = max(nb[n, k + 3], tb[i, k + 3])
-    for n in range(p - 1, 0, -1):
-        for k in range(3):
-            nb[n, k] = min(nb[2 * n, k], nb[2 * n + 1, k])
-            nb[n, k + 3] = max(nb[2 * n, k + 3], nb[2 * n + 1, k + 3])
+            nb[n, k] = np.inf
+            nb[n, k + 3] = -np.inf
+        i0 = (n - p) * LEAF
+        for i in range(i0, min(i0 + LEAF, m)):
+            for k in range(3):
+                nb[n, k] = min(nb[n, k], tb[i, k])
+                nb[n, k + 3] = max(nb[n, k + 3], tb[i, k + 3])
+    nb[0, :3] = np.inf
+    nb[0, 3:] = -np.inf
+    width = p // 2
+    while width >= 1:  # one level at a time, bottom-up
+        for n in prange(width, 2 * width):
+            for k in range(3):
+                nb[n, k] = min(nb[2 * n, k], nb[2 * n + 1, k])
+                nb[n, k + 3] = max(nb[2 * n, k + 3], nb[2 * n + 1, k + 3])
+        width //= 2
     return fs, tb, nb
 
 
@@ -249,11 +301,10 @@ class TriangleBVH:
     def __init__(self, vertices: np.ndarray, faces: np.ndarray):
         v = np.ascontiguousarray(vertices, dtype=np.float64).reshape(-1, 3)
         f = _checked_faces(faces, v.shape[0])
-        lo, hi, cen = _boxes_and_centroids(v, f)
+        lo, hi, rows = _boxes_and_centroids(v, f)
         n_leaves = max(1, -(-f.shape[0] // LEAF))
         self.log2_leaves = int(n_leaves - 1).bit_length()
-        # Non-finite centroids would break the selection's comparisons.
-        self.order = _kd_order(np.nan_to_num(cen, nan=0.0, posinf=0.0, neginf=0.0), self.log2_leaves)
+        self.order = _kd_order(rows, self.log2_leaves)
         self.faces, self.tri_box, self.node_box = _build_nodes(lo, hi, f, self.order, self.log2_leaves)
         self.vertices = v
 
@@ -447,13 +498,13 @@ def _edges_meet(V, T, f, g, NRM, tol):
     return False
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def face_geometry(V, F):
     """Per-face unit normal and doubled area ``(nx, ny, nz, |n|)``; plane tolerance ``1e-9 x`` longest edge."""
     m = F.shape[0]
     nrm = np.empty((m, 4))
     tol = np.empty(m)
-    for t in range(m):
+    for t in prange(m):
         a = F[t, 0]
         b = F[t, 1]
         c = F[t, 2]
@@ -573,6 +624,8 @@ def _traverse(a0, b0, V, F, CF, NRM, TOL, skip, TB, NB, logp, out, n_out):
         a = stack[top, 0]
         b = stack[top, 1]
         if a == b:
+            if NB[a, 0] > NB[a, 3]:
+                continue  # an empty subtree (inverted box)
             if a < p:
                 stack[top, 0] = 2 * a
                 stack[top, 1] = 2 * a
@@ -641,20 +694,77 @@ def _work_items(logp, depth):
     return arr
 
 
+#: Work items are dealt to this many strided chunks, so both threads of
+#: numba's static schedule get a fair share of the few expensive items (the
+#: items list is in tree order, and contiguous halves measured 0.646 s vs
+#: 0.005 s of work on the 848 k-face CT surface).
+_CHUNKS = 64
+
+
 @njit(cache=True, parallel=True)
 def _run(V, F, CF, NRM, TOL, skip, TB, NB, logp, items, offsets, out):
     """Intersecting pairs per work item; with ``out`` sized to the total, item
     ``w`` also writes its pairs at ``out[offsets[w]:]`` (disjoint regions, so
     the second pass runs in parallel too). One function for both passes: numba
     compiles the inlined narrow phase once, not once per caller."""
-    counts = np.zeros(items.shape[0], dtype=np.int64)
+    n_items = items.shape[0]
+    counts = np.zeros(n_items, dtype=np.int64)
     write = out.shape[0] > 0
-    for w in prange(items.shape[0]):
-        a = items[w, 0]
-        b = items[w, 1]
-        if a != b and not _overlap(NB, a, NB, b):
+    for ch in prange(_CHUNKS):
+        for w in range(ch, n_items, _CHUNKS):
+            a = items[w, 0]
+            b = items[w, 1]
+            if a != b and not _overlap(NB, a, NB, b):
+                continue
+            counts[w] = _traverse(a, b, V, F, CF, NRM, TOL, skip, TB, NB, logp, out, offsets[w] if write else 0)
+    return counts
+
+
+@njit(cache=True)
+def _query(i, V, F, CF, NRM, TOL, skip, TB, NB, logp, in_sub, out, n_out):
+    """Pairs of face i (tree position) with every face whose box overlaps its
+    box; a partner j also in the subset is taken only when j > i, so each
+    pair is found once. Returns the number found, writing them from n_out."""
+    p = 1 << logp
+    m = F.shape[0]
+    stack = np.empty(2 * (logp + 2), dtype=np.int64)
+    stack[0] = 1
+    top = 1
+    count = 0
+    while top > 0:
+        top -= 1
+        n = stack[top]
+        if not _overlap(TB, i, NB, n):
             continue
-        counts[w] = _traverse(a, b, V, F, CF, NRM, TOL, skip, TB, NB, logp, out, offsets[w] if write else 0)
+        if n < p:
+            stack[top] = 2 * n
+            stack[top + 1] = 2 * n + 1
+            top += 2
+            continue
+        j0 = (n - p) * LEAF
+        for j in range(j0, min(j0 + LEAF, m)):
+            if j == i or skip[j] or (in_sub[j] and j < i) or not _overlap(TB, i, TB, j):
+                continue
+            # Same argument order as the full traversal (lower tree position
+            # first): the narrow phase is not bit-for-bit symmetric.
+            hit = tri_tri(V, F, CF, NRM, TOL, i, j) if i < j else tri_tri(V, F, CF, NRM, TOL, j, i)
+            if hit:
+                if n_out + count < out.shape[0]:
+                    out[n_out + count, 0] = min(i, j)
+                    out[n_out + count, 1] = max(i, j)
+                count += 1
+    return count
+
+
+@njit(cache=True, parallel=True)
+def _run_subset(V, F, CF, NRM, TOL, skip, TB, NB, logp, sub, in_sub, offsets, out):
+    """:func:`_query` for each subset face (tree positions); two passes like :func:`_run`."""
+    counts = np.zeros(sub.shape[0], dtype=np.int64)
+    write = out.shape[0] > 0
+    for c in prange(sub.shape[0]):
+        i = sub[c]
+        if not skip[i]:
+            counts[c] = _query(i, V, F, CF, NRM, TOL, skip, TB, NB, logp, in_sub, out, offsets[c] if write else 0)
     return counts
 
 
@@ -688,8 +798,63 @@ def _checked_faces(faces, n_vertices: int) -> np.ndarray:
 _WORK_DEPTH = 7
 
 
+@njit(cache=True, parallel=True)
+def _prepare(V, FS, canon, weld, TB):
+    """Locality-ordered vertices, faces and canonical faces in tree order, face
+    geometry and the skip mask (see :class:`_Prepared`)."""
+    n = V.shape[0]
+    m = FS.shape[0]
+    new = _renumber(FS, n)
+    Vn = np.empty_like(V)
+    for x in prange(n):
+        for k in range(3):
+            Vn[new[x], k] = V[x, k]
+    Fn = np.empty_like(FS)
+    CF = np.empty_like(FS) if weld else Fn
+    for t in prange(m):
+        for k in range(3):
+            Fn[t, k] = new[FS[t, k]]
+            if weld:
+                CF[t, k] = canon[FS[t, k]]
+    # Extent of the finite vertices: the area criterion of topology.degenerate_faces.
+    lo0 = lo1 = lo2 = np.inf
+    hi0 = hi1 = hi2 = -np.inf
+    any_finite = False
+    for x in range(n):
+        if np.isfinite(V[x, 0]) and np.isfinite(V[x, 1]) and np.isfinite(V[x, 2]):
+            any_finite = True
+            lo0 = min(lo0, V[x, 0])
+            hi0 = max(hi0, V[x, 0])
+            lo1 = min(lo1, V[x, 1])
+            hi1 = max(hi1, V[x, 1])
+            lo2 = min(lo2, V[x, 2])
+            hi2 = max(hi2, V[x, 2])
+    scale = max(hi0 - lo0, max(hi1 - lo1, hi2 - lo2)) if any_finite else 0.0
+    thr = (1e-12 * scale * scale) ** 2
+    nrm, tol = face_geometry(Vn, Fn)
+    skip = np.empty(m, dtype=np.bool_)
+    for t in prange(m):
+        a = CF[t, 0]
+        b = CF[t, 1]
+        c = CF[t, 2]
+        bad = a == b or b == c or a == c or not nrm[t, 3] * nrm[t, 3] > thr
+        for k in range(6):
+            if not np.isfinite(TB[t, k]):
+                bad = True
+        skip[t] = bad
+    return Vn, Fn, CF, nrm, tol, skip
+
+
+#: Subsets larger than this fraction of the faces use the full traversal.
+_SUBSET_FULL = 0.15
+
+
 class _Prepared:
-    """Everything the kernels need, in tree order with locality-ordered vertices."""
+    """Everything the kernels need, in tree order with locality-ordered vertices.
+
+    Faces with no usable plane are skipped: repeated (canonical) index,
+    non-finite coordinates, or the area criterion of topology.degenerate_faces.
+    """
 
     def __init__(self, vertices, faces, weld=True, bvh=None):
         v = np.ascontiguousarray(vertices, dtype=np.float64).reshape(-1, 3)
@@ -698,21 +863,8 @@ class _Prepared:
             bvh = TriangleBVH(v, f)
         elif bvh.faces.shape != f.shape:
             raise ValueError("bvh was built for other faces")
-        canon = canonical_vertex_ids(v) if weld else np.arange(v.shape[0], dtype=np.int64)
-        self.cf = np.ascontiguousarray(canon[bvh.faces])
-        new = _renumber(bvh.faces, v.shape[0])
-        self.v = np.empty_like(v)
-        self.v[new] = v
-        self.f = new[bvh.faces]
-        self.nrm, self.tol = face_geometry(self.v, self.f)
-        # Faces with no usable plane are skipped: repeated (canonical) index,
-        # non-finite coordinates, or the area criterion of topology.degenerate_faces.
-        finite = np.all(np.isfinite(v), axis=1)
-        scale = float(np.ptp(v[finite], axis=0).max()) if finite.any() else 0.0
-        cf = self.cf
-        self.skip = ((cf[:, 0] == cf[:, 1]) | (cf[:, 1] == cf[:, 2]) | (cf[:, 0] == cf[:, 2])
-                     | ~np.all(np.isfinite(bvh.tri_box), axis=1)
-                     | ~(self.nrm[:, 3] ** 2 > (1e-12 * scale * scale) ** 2))
+        canon = canonical_vertex_ids(v) if weld else np.zeros(0, dtype=np.int64)
+        self.v, self.f, self.cf, self.nrm, self.tol, self.skip = _prepare(v, bvh.faces, canon, weld, bvh.tri_box)
         self.bvh = bvh
         self.items = _work_items(bvh.log2_leaves, _WORK_DEPTH)
 
@@ -731,17 +883,54 @@ class _Prepared:
         _run(*self.args(), self.items, offsets, out)
         return out
 
+    def subset_pairs(self, among, count_only=False):
+        """Pairs (tree positions) with at least one face in ``among`` (original indices or mask)."""
+        m = self.f.shape[0]
+        among = np.asarray(among)
+        if among.dtype == bool:
+            if among.shape != (m,):
+                raise ValueError(f"among: a mask must have one entry per face ({m})")
+            idx = np.flatnonzero(among)
+        else:
+            idx = np.unique(among.astype(np.int64).ravel())
+            if idx.size and (idx[0] < 0 or idx[-1] >= m):
+                raise ValueError(f"among: face indices must lie in [0, {m})")
+        pos = np.empty(m, dtype=np.int64)
+        pos[self.bvh.order] = np.arange(m)
+        sub = np.sort(pos[idx])
+        in_sub = np.zeros(m, dtype=np.bool_)
+        in_sub[sub] = True
+        none = np.empty((0, 2), dtype=np.int64)
+        if sub.size > _SUBSET_FULL * m:
+            # A query per face descends from the root (~5 us per face on the CT
+            # surface, 7x the dual-tree traversal's share): for big subsets
+            # the full traversal, filtered, is cheaper and finds the same pairs.
+            counts = self.counts()
+            pairs = self.pairs(counts) if counts.sum() else none
+            pairs = pairs[in_sub[pairs].any(axis=1)]
+            return np.array([len(pairs)]), pairs
+        counts = _run_subset(*self.args(), sub, in_sub, np.zeros(sub.size, dtype=np.int64), none)
+        if count_only or counts.sum() == 0:
+            return counts, none
+        offsets = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        out = np.empty((int(counts.sum()), 2), dtype=np.int64)
+        _run_subset(*self.args(), sub, in_sub, offsets, out)
+        return counts, out
+
 
 def count_self_intersections(vertices: np.ndarray, faces: np.ndarray, *, weld: bool = True,
-                             bvh: TriangleBVH | None = None) -> int:
+                             bvh: TriangleBVH | None = None, among=None) -> int:
     """Number of intersecting face pairs (see :func:`self_intersections`), without listing them."""
     if len(faces) < 2:
         return 0
-    return int(_Prepared(vertices, faces, weld, bvh).counts().sum())
+    prep = _Prepared(vertices, faces, weld, bvh)
+    if among is not None:
+        return int(prep.subset_pairs(among, count_only=True)[0].sum())
+    return int(prep.counts().sum())
 
 
 def self_intersections(vertices: np.ndarray, faces: np.ndarray, max_pairs: int | None = None, *,
-                       weld: bool = True, bvh: TriangleBVH | None = None) -> np.ndarray:
+                       weld: bool = True, bvh: TriangleBVH | None = None, among=None) -> np.ndarray:
     """Pairs of faces that intersect each other.
 
     Parameters
@@ -758,25 +947,37 @@ def self_intersections(vertices: np.ndarray, faces: np.ndarray, max_pairs: int |
         the caller has welded already (saves ~0.2 s per million vertices).
     bvh : TriangleBVH, optional
         Prebuilt for these vertices and faces (saves rebuilding it).
+    among : array_like of int or bool mask (M,), optional
+        Only the pairs in which at least one face is one of these (an
+        incremental guard re-checking the faces it touched). The tree is
+        searched from these faces only, so the search costs in proportion to
+        their number; the BVH (pass ``bvh``) and per-face set-up stay O(M).
 
     Returns
     -------
     ndarray, shape (K, 2), int64
-        Original face indices ``(i, j)`` with ``i < j``, sorted.
+        Original face indices ``(i, j)`` with ``i < j``, sorted. With
+        ``among``: exactly the rows of the full result that contain a face
+        of the subset.
 
     Notes
     -----
     See the module docstring for what counts (adjacent faces included) and the
-    precision argument. Degenerate faces are skipped. Cost: about a second for
-    a million faces on two cores, after a one-off numba compilation (cached).
+    precision argument. Degenerate faces are skipped. Cost: 0.2-0.4 s for
+    850 k faces on two cores (BVH build included), after a one-off numba
+    compilation (cached).
     """
     if len(faces) < 2:
         return np.zeros((0, 2), dtype=np.int64)
     prep = _Prepared(vertices, faces, weld, bvh)
-    counts = prep.counts()
+    if among is not None:
+        counts, tree_pairs = prep.subset_pairs(among)
+    else:
+        counts = prep.counts()
+        tree_pairs = prep.pairs(counts) if counts.sum() else None
     if counts.sum() == 0:
         return np.zeros((0, 2), dtype=np.int64)
-    pairs = np.sort(prep.bvh.order[prep.pairs(counts)], axis=1)
+    pairs = np.sort(prep.bvh.order[tree_pairs], axis=1)
     pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
     return pairs if max_pairs is None else pairs[: int(max_pairs)]
 

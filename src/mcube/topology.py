@@ -1,7 +1,8 @@
 """Mesh topology primitives shared by the stages and by ``mcube check``.
 
-All functions are vectorised over the face array (no Python loops over
-faces), so they stay well under a second on million-face meshes.
+All functions are vectorised over the face array or delegate to the
+compiled kernels of :mod:`mcube.check` (imported on first use, so importing
+this module stays cheap); on a million faces they take well under 0.1 s.
 """
 from __future__ import annotations
 
@@ -50,69 +51,76 @@ class EdgeStats:
 
 
 def edge_stats(faces: np.ndarray, n_vertices: int | None = None) -> EdgeStats:
+    """Edge counts of a triangle mesh (one compiled pass, :func:`mcube.check.topology_counts`)."""
+    from .check import topology_counts
+
     faces = np.asarray(faces, dtype=np.int64)
     if faces.size == 0:
         return EdgeStats(0, 0, 0, 0)
     nv = int(faces.max()) + 1 if n_vertices is None else int(n_vertices)
-    he = directed_edges(faces)
-    keys = _edge_keys(he, nv)
-    order = np.argsort(keys, kind="stable")
-    ks = keys[order]
-    starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
-    counts = np.diff(np.r_[starts, ks.size])
-    # Orientation: for an edge used twice, one half-edge must go lo->hi and the other hi->lo.
-    forward = (he[:, 0] < he[:, 1])[order].astype(np.int64)
-    fwd_sum = np.add.reduceat(forward, starts)
-    two = counts == 2
-    return EdgeStats(
-        n_edges=int(starts.size),
-        boundary_edges=int(np.count_nonzero(counts == 1)),
-        nonmanifold_edges=int(np.count_nonzero(counts > 2)),
-        misoriented_edges=int(np.count_nonzero(two & (fwd_sum != 1))),
-    )
+    c = topology_counts(faces, nv)
+    return EdgeStats(c.n_edges, c.boundary_edges, c.nonmanifold_edges, c.misoriented_edges)
 
 
 def nonmanifold_vertices(faces: np.ndarray, n_vertices: int) -> int:
     """Vertices whose incident faces do not form a single fan (a "bow tie").
 
-    Delegates to the compiled kernel in :mod:`mcube.check` (a corner
-    union-find), ~20x faster than a sparse-graph formulation on 1 M faces.
+    Degenerate faces (a repeated index) are not part of any fan. Delegates
+    to the compiled per-vertex pass of :func:`mcube.check.topology_counts`.
     """
-    from .check import nonmanifold_vertex_count
+    from .check import topology_counts
 
     faces = np.asarray(faces, dtype=np.int64)
-    return 0 if faces.size == 0 else nonmanifold_vertex_count(faces, n_vertices)
+    return 0 if faces.size == 0 else topology_counts(faces, n_vertices).nonmanifold_vertices
 
 
 def face_components(faces: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray]:
-    """Connected components of faces (sharing a vertex), via a sparse graph.
+    """Connected components of faces (sharing a vertex).
 
-    Returns ``(n_components, label_per_face)``.
+    Returns ``(n_components, label_per_face)``; labels are numbered in order
+    of each component's lowest vertex index. A compiled union-find
+    (:func:`mcube.check._face_components_kernel`): 0.02-0.03 s for 848 k
+    faces, where the sparse-graph version took 0.12 s.
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+    from .check import _face_components_kernel
 
-    faces = np.asarray(faces, dtype=np.int64)
+    faces = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
     if faces.size == 0:
         return 0, np.zeros(0, dtype=np.int64)
-    rows = np.concatenate([faces[:, 0], faces[:, 1]])
-    cols = np.concatenate([faces[:, 1], faces[:, 2]])
-    g = coo_matrix((np.ones(rows.size, dtype=np.int8), (rows, cols)), shape=(n_vertices, n_vertices))
-    n, vlab = connected_components(g, directed=False)
-    flab = vlab[faces[:, 0]]
-    # Renumber to the components that actually hold faces (isolated vertices form their own).
-    uniq, flab = np.unique(flab, return_inverse=True)
-    return int(uniq.size), flab.astype(np.int64)
+    n, lab = _face_components_kernel(faces, int(n_vertices))
+    return int(n), lab
 
 
-def degenerate_faces(vertices: np.ndarray, faces: np.ndarray, rel_eps: float = 1e-12) -> np.ndarray:
-    """Boolean mask of faces with a repeated index or (near-)zero area."""
+def degenerate_faces(vertices: np.ndarray, faces: np.ndarray, rel_eps: float = 1e-12, *,
+                     among=None, scale: float | None = None) -> np.ndarray:
+    """Boolean mask of faces with a repeated index or (near-)zero area.
+
+    Parameters
+    ----------
+    vertices, faces : ndarray
+        The mesh.
+    rel_eps : float
+        Zero area means twice the area is at most ``rel_eps * scale**2``.
+    among : array_like of int or bool mask, optional
+        Test only these faces (the result is still one entry per face, False
+        elsewhere), at a cost in proportion to their number.
+    scale : float, optional
+        The mesh extent (largest side of the vertex bounding box), when the
+        caller knows it; computing it is the one O(N) step with ``among``.
+    """
     f = np.asarray(faces, dtype=np.int64)
-    rep = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
     v = vertices
+    if scale is None:
+        scale = np.ptp(v, axis=0).max() if v.size else 1.0
+    if among is not None:
+        out = np.zeros(f.shape[0], dtype=bool)
+        idx = np.asarray(among)
+        idx = np.flatnonzero(idx) if idx.dtype == bool else idx.astype(np.int64).ravel()
+        out[idx] = degenerate_faces(v, f[idx], rel_eps, scale=scale)
+        return out
+    rep = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
     cr = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
     a2 = np.einsum("ij,ij->i", cr, cr)
-    scale = np.ptp(v, axis=0).max() if v.size else 1.0
     return rep | (a2 <= (rel_eps * scale * scale) ** 2)
 
 

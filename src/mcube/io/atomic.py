@@ -16,6 +16,17 @@ from typing import IO, Iterator
 from ..errors import OutputError
 
 TMP_PREFIX = ".mcube-tmp-"
+#: Temporary files currently open, so an interrupt that lands between two
+#: bytecodes of the cleanup below can still be mopped up by the CLI.
+_LIVE: set[str] = set()
+
+
+def remove_partial_outputs() -> None:
+    """Delete every temporary file still open (called by the CLI on an interrupt)."""
+    for tmp in list(_LIVE):
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        _LIVE.discard(tmp)
 
 
 def check_writable(path: Path, overwrite: bool) -> None:
@@ -36,7 +47,14 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
     path = Path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=TMP_PREFIX, suffix=path.suffix, dir=path.parent)
+        # Signals wait until the name is registered: no window where a
+        # Ctrl-C could leave an unregistered temporary behind.
+        blocked = _block_signals()
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=TMP_PREFIX, suffix=path.suffix, dir=path.parent)
+            _LIVE.add(tmp)
+        finally:
+            _unblock_signals(blocked)
     except OSError as exc:
         raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
     try:
@@ -46,13 +64,31 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
             os.fsync(fh.fileno())
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
+        _LIVE.discard(tmp)
     except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        _LIVE.discard(tmp)
         if isinstance(exc, OSError):
             # Disk full, quota, target is a folder...: the user's to fix, not a bug.
             raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
         raise
+
+
+def _block_signals():
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+
+
+def _unblock_signals(previous) -> None:
+    import signal
+
+    if previous is not None:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:

@@ -508,7 +508,16 @@ def _fill(plan: _Plan, decoder: _Decoder, shape_rc: tuple[int, int], as_int: boo
         return cache[s]
 
     for t, (a, b, w) in enumerate(plan.targets):
-        img = slot(a)
+        fr = plan.slots[a][0]
+        if as_int and w == 0 and len(plan.slots[a]) == 1 and int(fr.slope) == 1:
+            raw = decoder.raw(fr)
+            got = _direct_int16(raw, fr, out[:, :, t])
+            if got is not None:
+                lo, hi = min(lo, got[0]), max(hi, got[1])
+                continue
+            img = raw.astype(np.int32) + int(fr.intercept)  # as real() does, without decoding again
+        else:
+            img = slot(a)
         if w > 0:
             img = (1.0 - w) * img.astype(np.float32) + w * slot(b).astype(np.float32)
             if as_int:
@@ -523,6 +532,24 @@ def _fill(plan: _Plan, decoder: _Decoder, shape_rc: tuple[int, int], as_int: boo
         shown = ", ".join(dup_ignored[:3]) + (f" and {len(dup_ignored) - 3} more" if len(dup_ignored) > 3 else "")
         plan.warnings.append(f"ignored {len(dup_ignored)} duplicate slice(s) with identical pixels at {shown}")
     return out, (lo, hi)
+
+
+def _direct_int16(raw: np.ndarray, fr: _Frame, dst: np.ndarray):
+    """Write ``raw * slope + intercept`` straight into the int16 slice ``dst``.
+
+    The common CT case (integer rescale, slope 1, stored range that lands
+    in int16): one pass, computed in int32 by the ufunc's own small buffers,
+    instead of a full int32 image plus a copy. Returns the slice's value
+    range, or None (nothing written) when the fast case does not apply.
+    """
+    if raw.dtype.kind not in "iu" or raw.dtype.itemsize > 2 or dst.dtype != np.int16:
+        return None
+    inter = int(fr.intercept)
+    lo, hi = int(raw.min()) + inter, int(raw.max()) + inter
+    if lo < -32768 or hi > 32767:
+        return None
+    np.add(raw, np.int32(inter), out=dst.T, dtype=np.int32, casting="unsafe")
+    return float(lo), float(hi)
 
 
 # ---------------------------------------------------------------------------

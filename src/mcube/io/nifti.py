@@ -41,6 +41,7 @@ import contextlib
 import gzip
 import logging
 import math
+import zlib
 from pathlib import Path
 from typing import Iterator
 
@@ -186,11 +187,57 @@ def _apply_scaling(raw: np.ndarray, slope: float, inter: float) -> np.ndarray:
     return np.asarray(out)
 
 
-def _read_frame(img, t: int | None, n_extra: int) -> np.ndarray:
+#: Compressed bytes read per step and most bytes inflated per step (bounds
+#: the working memory of :func:`_read_gzip_into` whatever the ratio).
+_GZ_READ = 1 << 20
+_GZ_OUT = 1 << 22
+
+
+def _read_gzip_into(path: Path, offset: int, out: np.ndarray) -> None:
+    """Inflate a gzip file's bytes ``offset ..`` straight into ``out``'s memory.
+
+    nibabel reads a ``.nii.gz`` through :mod:`gzip`, which builds the whole
+    payload as ``bytes`` and then copies it into the array: twice the volume
+    at the peak (315 MB for a 512x512x300 CT). Here zlib inflates a few MB
+    at a time into the preallocated array, so the peak is the volume itself;
+    multi-member streams (pigz, bgzip) are followed across members.
+    """
+    flat = memoryview(out.reshape(-1, order="A")).cast("B")
+    nbytes = flat.nbytes
+    pos = -int(offset)  # position relative to the first voxel byte
+    d = zlib.decompressobj(wbits=31)
+    with open(path, "rb") as fh:
+        data = b""
+        while pos < nbytes:
+            if not data:
+                data = fh.read(_GZ_READ)
+                if not data:
+                    raise EOFError("the compressed data ends before the last voxel")
+            chunk = memoryview(d.decompress(data, _GZ_OUT))
+            if d.eof:  # end of one gzip member; another may follow
+                data = d.unused_data
+                d = zlib.decompressobj(wbits=31)
+            else:
+                data = d.unconsumed_tail
+            if pos < 0:
+                cut = min(-pos, len(chunk))
+                chunk = chunk[cut:]
+                pos += cut
+            m = min(len(chunk), nbytes - pos)
+            if m > 0:
+                flat[pos:pos + m] = chunk[:m]
+                pos += m
+
+
+def _read_frame(img, t: int | None, n_extra: int, path: Path | None = None) -> np.ndarray:
     """The unscaled voxels of frame ``t`` (None: the 3-D image) as an [i,j,k] array."""
     proxy = img.dataobj
     if t is None:
-        raw = np.asanyarray(proxy.get_unscaled())
+        if path is not None and path.name.lower().endswith(".gz") and getattr(proxy, "order", "F") in "FC":
+            raw = np.empty(proxy.shape, dtype=proxy.dtype, order=proxy.order)
+            _read_gzip_into(path, int(proxy.offset), raw)
+        else:
+            raw = np.asanyarray(proxy.get_unscaled())
         return raw[(slice(None),) * 3 + (0,) * n_extra]
     # Read one frame only (fileslice seeks to it); for .nii.gz this avoids
     # holding every frame in memory to keep one.
@@ -272,7 +319,7 @@ def load_nifti(path, *, frame: int | str | None = None) -> Volume | list[Volume]
     def build(t: int) -> Volume:
         frame_warnings = list(warnings)
         try:
-            raw = _read_frame(img, t if len(dims) == 4 else None, extra)
+            raw = _read_frame(img, t if len(dims) == 4 else None, extra, path)
         except Exception as exc:  # truncated/corrupt data: OSError, EOFError, ValueError, zlib.error
             raise InputFormatError(f"{name}: cannot read the voxel data ({_reason(exc)}); the file may be truncated") from None
         data = native_byte_order(raw)

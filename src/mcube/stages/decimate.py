@@ -1,33 +1,45 @@
 """Quadric decimation that never tears a closed, manifold surface.
 
-fast-simplification (Sven Forstmann's quadric simplifier) is fast but has no
-link-condition check: it contracts edges whose endpoints share a third
-neighbour, which pinches the surface into non-manifold edges and "pillows"
-(two faces on the same three vertices). Measured on the 847 k-face bone
-surface of ../shared/data/ct-pancreas at iso 300 (closed and manifold going
-in): 438 non-manifold edges at 50 % reduction, 1775 at 90 %, plus duplicate
-faces where small specks collapse completely.
+The scheme is Sven Forstmann's Fast-Quadric-Mesh-Simplification (the engine
+inside fast-simplification): per-vertex plane quadrics, for every edge the
+error at its optimal position (endpoint or midpoint when the quadric is
+singular or both ends are on a border), and sweeps with a growing error
+threshold ``1e-9 * (it + 3) ** aggressiveness`` that collapse every edge
+under it in face order, a collapse making its neighbourhood wait for the
+next sweep. It is fast, but it contracts edges whose endpoints share a third
+neighbour, which pinches the surface into non-manifold edges and "pillows".
+Measured on the 847 k-face bone surface of ../shared/data/ct-pancreas at iso
+300 (closed and manifold going in): 438 non-manifold edges at 50 %
+reduction, 1775 at 90 %.
 
-The fix here keeps fast-simplification's choice and order of collapses (its
-quadric error and threshold sweeps) but *replays* them on our own
-connectivity, applying a collapse only when it is safe:
+Here the same sweeps run in one numba kernel on our own connectivity, and
+every collapse must pass, besides fast-simplification's fold and sliver
+tests (each moved face within ~78 degrees of its original normal, no angle
+at the new vertex under ~2.6 degrees):
 
 * the link condition (the endpoints share exactly the neighbours opposite the
-  edge) - this is what preserves the 2-manifold topology;
-* no collapse of an interior edge joining two boundary vertices, no vertex
-  left with fewer than three neighbours (a tetrahedron would become a pillow);
-* fast-simplification's own fold test (every moved face keeps its normal
-  within ~78 degrees of its original normal, and is not a sliver).
+  edge) - this is what keeps the surface 2-manifold;
+* border rules: no interior edge joining two border vertices, no vertex left
+  with fewer than three neighbours (a tetrahedron would become a pillow);
+* turn tests: no moved face turns by more than 60 degrees in one collapse,
+  nor ends up more than 52 degrees from its original normal
+  (fast-simplification allows 78 from the original, in any number of steps;
+  such swings are what make thin bone cross itself);
+* frozen vertices (and the ends of non-manifold input edges) never move.
 
-Skipped collapses leave the mesh above its target, so the replay is followed
-by another fast-simplification round on the (valid) result, replayed the same
-way, until the target is met or no progress is made. Each round's result is
-checked with :mod:`mcube.topology`; a mesh that fails the check is never
-returned - the last valid one is, with a warning saying how far it got.
+When nothing is refused the result is fast-simplification's, vertex for
+vertex. Refused collapses simply wait for a later sweep (the threshold keeps
+growing), so the target is met unless no legal collapse is left; a refused
+edge is not tried again until a collapse changes something around it (the
+outcome would be the same). Tetrahedral specks are set aside for good. The output
+topology is checked; a mesh with more defects than the input is never
+returned (the input is, with a warning).
 
-Every prefix of the accepted collapse sequence is itself a valid mesh, which
-is how ``max_error_mm`` works: a bisection over that sequence with an exact
-two-sided point-to-triangle distance on dense samples of both surfaces.
+``max_error_mm`` adds a per-collapse distance test (the merged input
+vertices and faces stay near the new faces and vice versa), then measures
+the whole result - certified from input to output face by face, on dense
+samples from output to input - and redoes the decimation with a tighter
+local tolerance in the rare case it is exceeded.
 """
 from __future__ import annotations
 
@@ -39,15 +51,21 @@ import numpy as np
 
 from ..errors import UsageError
 from ..model import Mesh
-from ..topology import edge_stats, face_components, nonmanifold_vertices
 
 log = logging.getLogger("mcube")
 
-#: Collapses per round are capped at this many: more rounds are cheap (each
-#: works on the already-reduced mesh) and the result is the same.
-MAX_ROUNDS = 6
 #: Largest reduction tried when only ``max_error_mm`` is given.
 MAX_AUTO_REDUCTION = 0.99
+#: Threshold sweeps at most (fast-simplification's limit).
+MAX_SWEEPS = 100
+#: No collapse may turn a moved face by more than this (degrees) ...
+MAX_TURN_DEG = 60.0
+#: ... nor leave it turned by more than this from its original normal
+#: (fast-simplification allows 78.5). Measured on the smoothed pancreas bone
+#: at 90 %: crossing face pairs 510 with neither test, 424 with the turn
+#: test, 283 with both (input: 36). Stricter pairs cross less (45/46
+#: degrees: 187) but cost volume on small noisy shapes (tests/test_decimate.py).
+MAX_FOLD_DEG = 52.0
 
 
 @dataclass
@@ -65,12 +83,16 @@ class DecimationResult:
         Two-sided distance between input and output measured on dense
         samples, when ``max_error_mm`` was asked for.
     rounds : int
-        fast-simplification rounds run.
+        Threshold sweeps run (of the last attempt, with ``max_error_mm``).
     skipped_collapses : int
-        Collapses proposed by fast-simplification and refused by the
-        topology/fold checks.
+        Collapse attempts that fast-simplification's own tests allow and the
+        safety tests (link condition, border rules, turn, frozen, tolerance)
+        refused; an edge refused in several sweeps counts each time.
     warnings : list of str
         One-line, user-facing notes (target not reached, input not manifold).
+    vertex_map : ndarray of int64
+        For each input vertex, the output vertex it was merged into; -1 for
+        input vertices no face uses.
     """
 
     mesh: Mesh
@@ -82,6 +104,7 @@ class DecimationResult:
     rounds: int = 0
     skipped_collapses: int = 0
     warnings: list[str] = field(default_factory=list)
+    vertex_map: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
     def as_dict(self) -> dict:
         """Report-ready summary (no mesh)."""
@@ -98,293 +121,81 @@ class DecimationResult:
 
 
 # ----------------------------------------------------------------------------
-# The validated replay kernel (compiled with numba on first use).
+# The collapse driver (compiled with numba on first use, cached on disk).
 # ----------------------------------------------------------------------------
 
 
-def _replay_kernel(V, F, Q, coll, frozen, border0, target, fn0,
-                   tol, spacing, V0, F0, rptr0, ridx0, head, tail, nxt0):  # pragma: no cover - compiled
-    """Apply fast-simplification's collapses in order, skipping unsafe ones.
+def _edge_error(Q, V, border, a, b):  # pragma: no cover - compiled
+    """Quadric error of collapsing edge (a, b) and the position, ``(err, x, y, z)``.
 
-    Works on copies made by the caller: ``V`` (positions, updated), ``F``
-    (faces, relabelled), ``Q`` (per-vertex quadrics, 10 coefficients).
-
-    Every current vertex stands for a cluster of vertices of the original
-    input ``(V0, F0)``: a linked list ``head[v] -> nxt0[...] -> ... ->
-    tail[v]`` of original ids, merged on each collapse (updated in place).
-    With a finite ``tol`` a collapse is also refused when it would move the
-    surface farther than ``tol`` from the input (see :func:`_tol_check`;
-    ``rptr0``/``ridx0``: input vertex -> faces).
-
-    Returns ``(alive_faces, applied_mask, skip_reasons, border)``;
-    ``skip_reasons`` counts refusals: stale (vertex already gone or frozen),
-    not a manifold edge, link condition, boundary/valence, fold, non-finite,
-    tolerance.
+    fast-simplification's ``calculate_error``, bit for bit (``-1/det*d`` is
+    ``-(1/det)*d`` exactly, so one division serves the three coordinates),
+    so vertices land exactly where it puts them.
     """
-    n = V.shape[0]
-    m = F.shape[0]
-    K = coll.shape[0]
-    valive = np.ones(n, np.bool_)
-    falive = np.ones(m, np.bool_)
-    border = border0.copy()
-    applied = np.zeros(K, np.bool_)
-    reasons = np.zeros(7, np.int64)
-    check_tol = tol < np.inf
-    tol2 = tol * tol
-    FAN = 256
-    fan = np.empty((FAN, 3, 3))
-    fanv = np.empty((FAN, 3), np.int64)
-    # vertex -> incident faces, as slices of a growing reference array
-    deg = np.zeros(n, np.int64)
-    for f in range(m):
-        for j in range(3):
-            deg[F[f, j]] += 1
-    vstart = np.zeros(n, np.int64)
-    s = 0
-    for v in range(n):
-        vstart[v] = s
-        s += deg[v]
-    cap = 4 * 3 * m + 64
-    refs = np.empty(cap, np.int64)
-    vcount = np.zeros(n, np.int64)
-    for f in range(m):
-        for j in range(3):
-            v = F[f, j]
-            refs[vstart[v] + vcount[v]] = f
-            vcount[v] += 1
-    used = 3 * m
-    mark = np.zeros(n, np.int64)
-    stamp = 0
-    n_alive = m
-    p = np.zeros(3)
-    for k in range(K):
-        if n_alive <= target:
-            break
-        a = coll[k, 0]
-        b = coll[k, 1]
-        if a == b or not valive[a] or not valive[b] or frozen[a] or frozen[b]:
-            reasons[0] += 1
-            continue
-        stamp += 3
-        # Neighbours of a (without b), and the faces a and b share.
-        n_a = 0
-        n_shared = 0
-        for r in range(vstart[a], vstart[a] + vcount[a]):
-            f = refs[r]
-            if not falive[f]:
-                continue
-            has_b = F[f, 0] == b or F[f, 1] == b or F[f, 2] == b
-            if has_b:
-                n_shared += 1
-            for j in range(3):
-                w = F[f, j]
-                if w != a and w != b and mark[w] != stamp:
-                    mark[w] = stamp
-                    n_a += 1
-        if n_shared == 0 or n_shared > 2:
-            reasons[1] += 1
-            continue
-        n_common = 0
-        n_only_b = 0
-        for r in range(vstart[b], vstart[b] + vcount[b]):
-            f = refs[r]
-            if not falive[f]:
-                continue
-            for j in range(3):
-                w = F[f, j]
-                if w == a or w == b:
-                    continue
-                if mark[w] == stamp:
-                    mark[w] = stamp + 1
-                    n_common += 1
-                elif mark[w] != stamp + 1 and mark[w] != stamp + 2:
-                    mark[w] = stamp + 2
-                    n_only_b += 1
-        # Link condition for an edge: the common neighbours are exactly the
-        # vertices opposite the edge (two inside, one on a boundary edge).
-        if n_common != n_shared:
-            reasons[2] += 1
-            continue
-        if n_shared == 2 and border[a] and border[b]:
-            reasons[3] += 1
-            continue
-        union = n_a + n_only_b
-        if union < (2 if (border[a] or border[b]) else 3):
-            reasons[3] += 1
-            continue
-        # Target position: fast-simplification's calculate_error, verbatim.
-        q0 = Q[a, 0] + Q[b, 0]
-        q1 = Q[a, 1] + Q[b, 1]
-        q2 = Q[a, 2] + Q[b, 2]
-        q3 = Q[a, 3] + Q[b, 3]
-        q4 = Q[a, 4] + Q[b, 4]
-        q5 = Q[a, 5] + Q[b, 5]
-        q6 = Q[a, 6] + Q[b, 6]
-        q7 = Q[a, 7] + Q[b, 7]
-        q8 = Q[a, 8] + Q[b, 8]
-        q9 = Q[a, 9] + Q[b, 9]
-        det = q0 * q4 * q7 + q2 * q1 * q5 + q1 * q5 * q2 - q2 * q4 * q2 - q0 * q5 * q5 - q1 * q1 * q7
-        if det != 0.0 and not (border0[a] and border0[b]):
-            # cofactor determinants exactly as SymetricMatrix::det(...)
-            d1 = q1 * q5 * q8 + q3 * q4 * q7 + q2 * q6 * q5 - q3 * q5 * q5 - q1 * q6 * q7 - q2 * q4 * q8
-            d2 = q0 * q5 * q8 + q3 * q1 * q7 + q2 * q6 * q2 - q3 * q5 * q2 - q0 * q6 * q7 - q2 * q1 * q8
-            d3 = q0 * q4 * q8 + q3 * q1 * q5 + q1 * q6 * q2 - q3 * q4 * q2 - q0 * q6 * q5 - q1 * q1 * q8
-            p[0] = -1.0 / det * d1
-            p[1] = 1.0 / det * d2
-            p[2] = -1.0 / det * d3
+    q0 = Q[a, 0] + Q[b, 0]
+    q1 = Q[a, 1] + Q[b, 1]
+    q2 = Q[a, 2] + Q[b, 2]
+    q3 = Q[a, 3] + Q[b, 3]
+    q4 = Q[a, 4] + Q[b, 4]
+    q5 = Q[a, 5] + Q[b, 5]
+    q6 = Q[a, 6] + Q[b, 6]
+    q7 = Q[a, 7] + Q[b, 7]
+    q8 = Q[a, 8] + Q[b, 8]
+    q9 = Q[a, 9] + Q[b, 9]
+    det = q0 * q4 * q7 + q2 * q1 * q5 + q1 * q5 * q2 - q2 * q4 * q2 - q0 * q5 * q5 - q1 * q1 * q7
+    if det != 0.0 and not (border[a] and border[b]):
+        # cofactor determinants exactly as SymetricMatrix::det(...)
+        d1 = q1 * q5 * q8 + q3 * q4 * q7 + q2 * q6 * q5 - q3 * q5 * q5 - q1 * q6 * q7 - q2 * q4 * q8
+        d2 = q0 * q5 * q8 + q3 * q1 * q7 + q2 * q6 * q2 - q3 * q5 * q2 - q0 * q6 * q7 - q2 * q1 * q8
+        d3 = q0 * q4 * q8 + q3 * q1 * q5 + q1 * q6 * q2 - q3 * q4 * q2 - q0 * q6 * q5 - q1 * q1 * q8
+        inv = 1.0 / det
+        x = -inv * d1
+        y = inv * d2
+        z = -inv * d3
+        e = (q0 * x * x + 2 * q1 * x * y + 2 * q2 * x * z + 2 * q3 * x + q4 * y * y
+             + 2 * q5 * y * z + 2 * q6 * y + q7 * z * z + 2 * q8 * z + q9)
+        return e, x, y, z
+    best, bx, by, bz = np.inf, 0.0, 0.0, 0.0
+    for c in range(3):
+        if c == 0:
+            x, y, z = V[a, 0], V[a, 1], V[a, 2]
+        elif c == 1:
+            x, y, z = V[b, 0], V[b, 1], V[b, 2]
         else:
-            best = np.inf
-            for c in range(3):
-                if c == 0:
-                    x, y, z = V[a, 0], V[a, 1], V[a, 2]
-                elif c == 1:
-                    x, y, z = V[b, 0], V[b, 1], V[b, 2]
-                else:
-                    x = 0.5 * (V[a, 0] + V[b, 0])
-                    y = 0.5 * (V[a, 1] + V[b, 1])
-                    z = 0.5 * (V[a, 2] + V[b, 2])
-                e = (q0 * x * x + 2 * q1 * x * y + 2 * q2 * x * z + 2 * q3 * x + q4 * y * y
-                     + 2 * q5 * y * z + 2 * q6 * y + q7 * z * z + 2 * q8 * z + q9)
-                if e <= best:
-                    best = e
-                    p[0], p[1], p[2] = x, y, z
-        if not (np.isfinite(p[0]) and np.isfinite(p[1]) and np.isfinite(p[2])):
-            reasons[5] += 1
-            continue
-        # Fold test on every face that survives the collapse and moves.
-        bad = False
-        for side in range(2):
-            u = a if side == 0 else b
-            o = b if side == 0 else a
-            for r in range(vstart[u], vstart[u] + vcount[u]):
-                f = refs[r]
-                if not falive[f]:
-                    continue
-                if F[f, 0] == o or F[f, 1] == o or F[f, 2] == o:
-                    continue
-                j = 0
-                if F[f, 1] == u:
-                    j = 1
-                elif F[f, 2] == u:
-                    j = 2
-                i1 = F[f, (j + 1) % 3]
-                i2 = F[f, (j + 2) % 3]
-                e1x, e1y, e1z = V[i1, 0] - p[0], V[i1, 1] - p[1], V[i1, 2] - p[2]
-                e2x, e2y, e2z = V[i2, 0] - p[0], V[i2, 1] - p[1], V[i2, 2] - p[2]
-                l1 = math.sqrt(e1x * e1x + e1y * e1y + e1z * e1z)
-                l2 = math.sqrt(e2x * e2x + e2y * e2y + e2z * e2z)
-                if l1 == 0.0 or l2 == 0.0:
-                    bad = True
-                    break
-                e1x, e1y, e1z = e1x / l1, e1y / l1, e1z / l1
-                e2x, e2y, e2z = e2x / l2, e2y / l2, e2z / l2
-                if abs(e1x * e2x + e1y * e2y + e1z * e2z) > 0.999:
-                    bad = True
-                    break
-                nx = e1y * e2z - e1z * e2y
-                ny = e1z * e2x - e1x * e2z
-                nz = e1x * e2y - e1y * e2x
-                ln = math.sqrt(nx * nx + ny * ny + nz * nz)
-                ref2 = fn0[f, 0] * fn0[f, 0] + fn0[f, 1] * fn0[f, 1] + fn0[f, 2] * fn0[f, 2]
-                if ref2 > 0.0 and (nx * fn0[f, 0] + ny * fn0[f, 1] + nz * fn0[f, 2]) < 0.2 * ln:
-                    bad = True
-                    break
-            if bad:
-                break
-        if bad:
-            reasons[4] += 1
-            continue
-        if check_tol:
-            # The faces around the merged vertex after the collapse, p in place of a/b.
-            nf = 0
-            for side in range(2):
-                u = a if side == 0 else b
-                o = b if side == 0 else a
-                for r in range(vstart[u], vstart[u] + vcount[u]):
-                    f = refs[r]
-                    if not falive[f] or F[f, 0] == o or F[f, 1] == o or F[f, 2] == o:
-                        continue
-                    if nf == FAN:
-                        bad = True
-                        break
-                    for j in range(3):
-                        w = F[f, j]
-                        fanv[nf, j] = -1 if w == u else w
-                        for c in range(3):
-                            fan[nf, j, c] = p[c] if w == u else V[w, c]
-                    nf += 1
-            if not bad:
-                bad = not _tol_check_jit(a, b, p, fan, fanv, nf, V, F, falive, refs, vstart, vcount,
-                                         V0, F0, rptr0, ridx0, head, nxt0, tol2, spacing)
-            if bad:
-                reasons[6] += 1
-                continue
-        # Apply: a absorbs b.
-        if used + vcount[a] + vcount[b] > cap:
-            # Compact the reference array down to live faces.
-            vcount[:] = 0
-            for f in range(m):
-                if falive[f]:
-                    for j in range(3):
-                        vcount[F[f, j]] += 1
-            s = 0
-            for v in range(n):
-                vstart[v] = s
-                s += vcount[v]
-            vcount[:] = 0
-            for f in range(m):
-                if falive[f]:
-                    for j in range(3):
-                        v = F[f, j]
-                        refs[vstart[v] + vcount[v]] = f
-                        vcount[v] += 1
-            used = s
-        start = used
-        for r in range(vstart[a], vstart[a] + vcount[a]):
-            f = refs[r]
-            if not falive[f]:
-                continue
-            if F[f, 0] == b or F[f, 1] == b or F[f, 2] == b:
-                continue
-            refs[used] = f
-            used += 1
-        for r in range(vstart[b], vstart[b] + vcount[b]):
-            f = refs[r]
-            if not falive[f]:
-                continue
-            if F[f, 0] == a or F[f, 1] == a or F[f, 2] == a:
-                falive[f] = False
-                n_alive -= 1
-                continue
-            for j in range(3):
-                if F[f, j] == b:
-                    F[f, j] = a
-            refs[used] = f
-            used += 1
-        vstart[a] = start
-        vcount[a] = used - start
-        vcount[b] = 0
-        valive[b] = False
-        border[a] = border[a] or border[b]
-        V[a, 0], V[a, 1], V[a, 2] = p[0], p[1], p[2]
-        for c in range(10):
-            Q[a, c] += Q[b, c]
-        nxt0[tail[a]] = head[b]
-        tail[a] = tail[b]
-        applied[k] = True
-    return falive, applied, reasons, border
+            x = 0.5 * (V[a, 0] + V[b, 0])
+            y = 0.5 * (V[a, 1] + V[b, 1])
+            z = 0.5 * (V[a, 2] + V[b, 2])
+        e = (q0 * x * x + 2 * q1 * x * y + 2 * q2 * x * z + 2 * q3 * x + q4 * y * y
+             + 2 * q5 * y * z + 2 * q6 * y + q7 * z * z + 2 * q8 * z + q9)
+        if c == 0 or e <= best:  # ties: the later candidate wins, as there
+            best, bx, by, bz = e, x, y, z
+    return best, bx, by, bz
 
 
-def _quadric_kernel(V, F):  # pragma: no cover - compiled
-    """Per-vertex sums of face-plane quadrics and unit face normals.
+def _init_kernel(V, F, frozen, cap):  # pragma: no cover - compiled
+    """Vertex -> face lists, topology flags, quadrics, edge errors and face normals.
 
-    The same unweighted plane quadrics fast-simplification builds, so the
-    replay puts vertices exactly where it would.
+    ``locked`` (returned) is ``frozen`` plus the vertices the topology pass
+    says to keep; ``counts`` are the input's defect counts.
+
+    The quadrics are fast-simplification's unweighted plane quadrics, summed
+    per vertex in face order as it does (so bit-identical).
     """
     n = V.shape[0]
     m = F.shape[0]
-    Q = np.zeros((n, 10))
-    N = np.zeros((m, 3))
+    falive = np.ones(m, np.bool_)
+    vstart = np.zeros(n, np.int32)
+    vcount = np.zeros(n, np.int32)
+    refs = np.empty(cap, np.int32)
+    used = _build_refs_jit(F, falive, vstart, vcount, refs)
+    border = np.zeros(n, np.bool_)
+    locked = frozen.copy()
+    counts = np.zeros(4, np.int64)
+    counts[0], counts[1], counts[2], counts[3] = _ring_topology_jit(F, vstart, vcount, refs, border, locked, False)
+    # One 64-byte row per face: the three edge errors, their minimum and the
+    # face's original unit normal - what a visit to a face reads.
+    err = np.zeros((m, 8))
+    D = np.empty(m)
     for f in range(m):
         i, j, k = F[f, 0], F[f, 1], F[f, 2]
         ux, uy, uz = V[j, 0] - V[i, 0], V[j, 1] - V[i, 1], V[j, 2] - V[i, 2]
@@ -398,9 +209,13 @@ def _quadric_kernel(V, F):  # pragma: no cover - compiled
         else:
             # fast-simplification gets NaN here; zero keeps the quadric finite
             a, b, c = 0.0, 0.0, 0.0
-        N[f, 0], N[f, 1], N[f, 2] = a, b, c
-        d = -(a * V[i, 0] + b * V[i, 1] + c * V[i, 2])
-        for v in (i, j, k):
+        err[f, 4], err[f, 5], err[f, 6] = a, b, c
+        D[f] = -(a * V[i, 0] + b * V[i, 1] + c * V[i, 2])
+    Q = np.zeros((n, 10))
+    for v in range(n):
+        for r in range(vstart[v], vstart[v] + vcount[v]):
+            f = refs[r] >> 2
+            a, b, c, d = err[f, 4], err[f, 5], err[f, 6], D[f]
             Q[v, 0] += a * a
             Q[v, 1] += a * b
             Q[v, 2] += a * c
@@ -411,7 +226,475 @@ def _quadric_kernel(V, F):  # pragma: no cover - compiled
             Q[v, 7] += c * c
             Q[v, 8] += c * d
             Q[v, 9] += d * d
-    return Q, N
+    # Edge errors, each edge computed once (at its lower end, where both of
+    # its faces are seen) for both faces holding it.
+    emark = np.full(n, -1, np.int64)
+    ebuf = np.empty(n)
+    for v in range(n):
+        for r in range(vstart[v], vstart[v] + vcount[v]):
+            f = refs[r] >> 2
+            k = refs[r] & 3
+            for side in range(2):
+                w = F[f, (k + 1) % 3] if side == 0 else F[f, (k + 2) % 3]
+                if w < v:
+                    continue
+                if emark[w] != v:
+                    emark[w] = v
+                    ebuf[w] = _edge_error_jit(Q, V, border, v, w)[0]
+                err[f, k if side == 0 else (k + 2) % 3] = ebuf[w]
+    for f in range(m):
+        err[f, 3] = min(err[f, 0], min(err[f, 1], err[f, 2]))
+    return Q, err, falive, vstart, vcount, refs, used, border, locked, counts
+
+
+def _build_refs(F, falive, vstart, vcount, refs):  # pragma: no cover - compiled
+    """Vertex -> live faces, as contiguous slices of ``refs``; returns the used length.
+
+    Each reference is ``4 * face + corner`` (the vertex's place in the face),
+    which saves looking it up on every visit; relabelling keeps the corner.
+    """
+    vcount[:] = 0
+    for f in range(F.shape[0]):
+        if falive[f]:
+            for j in range(3):
+                vcount[F[f, j]] += 1
+    s = 0
+    for v in range(vstart.shape[0]):
+        vstart[v] = s
+        s += vcount[v]
+    vcount[:] = 0
+    for f in range(F.shape[0]):
+        if falive[f]:
+            for j in range(3):
+                v = F[f, j]
+                refs[vstart[v] + vcount[v]] = 4 * f + j
+                vcount[v] += 1
+    return s
+
+
+def _collapse_kernel(V, F64, frozen, target, agg, max_sweeps, cos2_fold, cos2_turn, min_n2,
+                     tol, spacing, V0, F0, rptr0, ridx0, head, tail, nxt0):  # pragma: no cover - compiled
+    """Threshold sweeps of safe edge collapses, in place.
+
+    ``V`` (positions) and ``F`` (faces, relabelled) are working copies;
+    ``frozen`` vertices never take part in a collapse, nor do the ends of
+    non-manifold or misoriented edges; vertices on open edges are border
+    vertices. ``cos2_fold`` and ``cos2_turn``: squared cosines of the
+    largest angle between a moved face's normal and its original normal, and
+    the normal it has before this collapse (both angles under 78 degrees);
+    ``min_n2``: no new face may have a squared doubled area this small. Every current vertex stands
+    for a cluster of input vertices: a linked list ``head[v] -> nxt0[...] ->
+    ... -> tail[v]`` (updated in place). With a finite ``tol`` each collapse
+    must also keep the surface within ``tol`` of the input ``(V0, F0)`` (see
+    :func:`_tol_check`; ``rptr0``/``ridx0``: input vertex -> faces).
+
+    Returns ``(alive_faces, refusals, sweeps, input_defect_counts)``, the
+    counts being open, non-manifold and misoriented edges and non-manifold
+    vertices; ``refusals`` counts attempts the safety tests refused although
+    fast-simplification's would pass: locked, not a 2-face edge, link
+    condition, border/valence, turn,
+    non-finite position, tolerance.
+    """
+    # 32-bit vertex and face references inside: half the memory traffic of
+    # the int64 arrays mcube passes around (2^29 faces at most)
+    F = F64.astype(np.int32)
+    n = V.shape[0]
+    m = F.shape[0]
+    # the reference array grows as collapses append the merged vertex's
+    # faces; compacted when full
+    cap = 2 * 3 * m + 1024
+    Q, err, falive, vstart, vcount, refs, used, border, locked, counts = _init_kernel_jit(V, F, frozen, cap)
+    p = np.zeros(3)
+    dirty = np.zeros(m, np.bool_)
+    reasons = np.zeros(7, np.int64)
+    check_tol = tol < np.inf
+    tol2 = tol * tol
+    FAN = 256
+    fanV = np.empty((3 * FAN, 3))
+    fanv = np.empty((FAN, 3), np.int64)
+    mark = np.zeros(n, np.int32)
+    stamp = 0
+    emark = np.zeros(n, np.int32)
+    ebuf = np.empty(n)
+    estamp = 0
+    n_alive = m
+    sweeps = 0
+    # Faces still worth visiting, in face order (the order of the sweeps),
+    # without the dead ones and without tetrahedra, which never lose a face.
+    act = np.arange(m).astype(np.int32)
+    n_act = m
+    stuck = np.zeros(m, np.bool_)
+    # An attempt depends only on the faces around its two ends (their
+    # positions, quadrics, neighbours), which change only when a collapse
+    # merges into one of them or into one of their neighbours: ``vtime``
+    # stamps those vertices with the collapse count, ``rtime`` the edge
+    # slots of faces with the count at which they were refused. A repeat
+    # would be refused again, so it is skipped - the result is unchanged.
+    clock = 1
+    vtime = np.zeros(n, np.int32)
+    rtime = np.zeros((m, 3), np.int32)
+    for it in range(max_sweeps):
+        if n_alive <= target:
+            break
+        if it > 0 and it % 5 == 0:
+            used = _build_refs_jit(F, falive, vstart, vcount, refs)
+        dirty[:] = False
+        thr = 1e-9 * (it + 3.0) ** agg
+        sweeps = it + 1
+        n_coll = 0
+        waiting = False
+        k = 0
+        for ii in range(n_act):
+            i = act[ii]
+            if not falive[i] or stuck[i]:
+                continue
+            act[k] = i  # compacting as we go (faces only die behind the scan or at it)
+            k += 1
+            if dirty[i]:
+                continue
+            if err[i, 3] > thr:
+                waiting = True
+                continue
+            for j in range(3):
+                if not err[i, j] < thr:
+                    waiting = True
+                    continue
+                a = F[i, j]
+                b = F[i, (j + 1) % 3]
+                if rtime[i, j] > 0 and vtime[a] <= rtime[i, j] and vtime[b] <= rtime[i, j]:
+                    continue  # refused before, and nothing around a or b has changed since
+                if border[a] != border[b]:
+                    rtime[i, j] = clock  # refused: the same again until something nearby changes
+                    continue  # fast-simplification's rule
+                if locked[a] or locked[b]:
+                    reasons[0] += 1
+                    rtime[i, j] = clock  # refused: the same again until something nearby changes
+                    continue
+                _, p[0], p[1], p[2] = _edge_error_jit(Q, V, border, a, b)
+                if not (np.isfinite(p[0]) and np.isfinite(p[1]) and np.isfinite(p[2])):
+                    reasons[5] += 1
+                    rtime[i, j] = clock  # refused: the same again until something nearby changes
+                    continue
+                # One pass over both endpoints' faces: neighbours for the link
+                # condition, and the fold/sliver/turn tests on the faces that
+                # survive and move.
+                stamp += 3
+                open_fan = border[a] or border[b]
+                n_a = 0
+                n_shared = 0
+                n_common = 0
+                n_only_b = 0
+                fs_bad = False
+                turn_bad = False
+                for side in range(2):
+                    u = a if side == 0 else b
+                    o = b if side == 0 else a
+                    ux, uy, uz = V[u, 0], V[u, 1], V[u, 2]
+                    for r in range(vstart[u], vstart[u] + vcount[u]):
+                        f = refs[r] >> 2
+                        if not falive[f]:
+                            continue
+                        k0 = refs[r] & 3
+                        i1 = F[f, (k0 + 1) % 3]
+                        i2 = F[f, (k0 + 2) % 3]
+                        shared = i1 == o or i2 == o
+                        # Neighbours: inside a closed fan each one follows the
+                        # vertex in exactly one face, on a border fan one does not.
+                        for q in range(2 if open_fan else 1):
+                            w = i1 if q == 0 else i2
+                            if w == o:
+                                continue
+                            if side == 0:
+                                if mark[w] != stamp:
+                                    mark[w] = stamp
+                                    n_a += 1
+                            elif mark[w] == stamp:
+                                mark[w] = stamp + 1
+                                n_common += 1
+                            elif mark[w] != stamp + 1 and mark[w] != stamp + 2:
+                                mark[w] = stamp + 2
+                                n_only_b += 1
+                        if shared and side == 0:
+                            n_shared += 1
+                        if shared:
+                            continue
+                        # fast-simplification's tests on unit edge vectors, written
+                        # with squared lengths instead of divisions and roots (the
+                        # same up to rounding): |cos| of the angle at p above 0.999
+                        # is a sliver, a normal under 0.2 of its original a fold.
+                        e1x, e1y, e1z = V[i1, 0] - p[0], V[i1, 1] - p[1], V[i1, 2] - p[2]
+                        e2x, e2y, e2z = V[i2, 0] - p[0], V[i2, 1] - p[1], V[i2, 2] - p[2]
+                        l12 = (e1x * e1x + e1y * e1y + e1z * e1z) * (e2x * e2x + e2y * e2y + e2z * e2z)
+                        d12 = e1x * e2x + e1y * e2y + e1z * e2z
+                        if l12 == 0.0 or d12 * d12 > 0.998001 * l12:
+                            fs_bad = True
+                            break
+                        nx = e1y * e2z - e1z * e2y
+                        ny = e1z * e2x - e1x * e2z
+                        nz = e1x * e2y - e1y * e2x
+                        ln2 = nx * nx + ny * ny + nz * nz
+                        if ln2 <= min_n2:
+                            turn_bad = True  # ours: a speck of a face (mcube.topology.degenerate_faces)
+                        f0, f1, f2 = err[f, 4], err[f, 5], err[f, 6]
+                        dn = nx * f0 + ny * f1 + nz * f2
+                        if f0 * f0 + f1 * f1 + f2 * f2 > 0.0:
+                            if dn < 0.0 or dn * dn < 0.04 * ln2:
+                                fs_bad = True
+                                break
+                            if dn * dn < cos2_fold * ln2:
+                                turn_bad = True  # ours, stricter: keep going (see above)
+                        if not turn_bad:
+                            # the face as it is now, u still in place
+                            g1x, g1y, g1z = V[i1, 0] - ux, V[i1, 1] - uy, V[i1, 2] - uz
+                            g2x, g2y, g2z = V[i2, 0] - ux, V[i2, 1] - uy, V[i2, 2] - uz
+                            mx = g1y * g2z - g1z * g2y
+                            my = g1z * g2x - g1x * g2z
+                            mz = g1x * g2y - g1y * g2x
+                            lm2 = mx * mx + my * my + mz * mz
+                            dm = nx * mx + ny * my + nz * mz
+                            if lm2 > 0.0 and (dm < 0.0 or dm * dm < cos2_turn * ln2 * lm2):
+                                turn_bad = True  # keep going: the fold test may refuse it anyway
+                    if fs_bad:
+                        break
+                if fs_bad:
+                    rtime[i, j] = clock  # refused: the same again until something nearby changes
+                    continue
+                # Link condition for an edge: the common neighbours are exactly
+                # the vertices opposite the edge (two inside, one on a border).
+                if n_shared == 0 or n_shared > 2:
+                    reasons[1] += 1
+                    rtime[i, j] = clock  # refused: the same again until something nearby changes
+                    continue
+                if n_common != n_shared:
+                    reasons[2] += 1
+                    rtime[i, j] = clock  # refused: the same again until something nearby changes
+                    continue
+                if n_shared == 2 and border[a] and border[b]:
+                    reasons[3] += 1
+                    rtime[i, j] = clock  # refused: the same again until something nearby changes
+                    continue
+                if n_a + n_only_b < (2 if (border[a] or border[b]) else 3):
+                    reasons[3] += 1
+                    if n_a + n_only_b == 2 and not (border[a] or border[b]):
+                        # a closed tetrahedron: no vertex outside it, so it never changes
+                        for r in range(vstart[a], vstart[a] + vcount[a]):
+                            stuck[refs[r] >> 2] = True
+                        for r in range(vstart[b], vstart[b] + vcount[b]):
+                            stuck[refs[r] >> 2] = True
+                    rtime[i, j] = clock  # refused: the same again until something nearby changes
+                    continue
+                if turn_bad:
+                    reasons[4] += 1
+                    rtime[i, j] = clock  # refused: the same again until something nearby changes
+                    continue
+                if check_tol:
+                    nf = 0
+                    bad = False
+                    for side in range(2):
+                        u = a if side == 0 else b
+                        o = b if side == 0 else a
+                        for r in range(vstart[u], vstart[u] + vcount[u]):
+                            f = refs[r] >> 2
+                            if not falive[f] or F[f, 0] == o or F[f, 1] == o or F[f, 2] == o:
+                                continue
+                            if nf == FAN:
+                                bad = True
+                                break
+                            for jj in range(3):
+                                w = F[f, jj]
+                                fanv[nf, jj] = -1 if w == u else w
+                                for c in range(3):
+                                    fanV[3 * nf + jj, c] = p[c] if w == u else V[w, c]
+                            nf += 1
+                    if not bad:
+                        bad = not _tol_check_jit(a, b, p, fanV, fanv, nf, V, F, falive, refs, vstart, vcount,
+                                                 V0, F0, rptr0, ridx0, head, nxt0, tol2, spacing)
+                    if bad:
+                        # Refused like the others until something nearby changes. (The
+                        # test also reads faces two rings away, so a change there could
+                        # let it pass; retrying on every sweep made the bounded path
+                        # 100x slower on CT bone: 150 s per attempt.)
+                        reasons[6] += 1
+                        rtime[i, j] = clock
+                        continue
+                # Apply: a absorbs b.
+                if used + vcount[a] + vcount[b] > cap:
+                    used = _build_refs_jit(F, falive, vstart, vcount, refs)
+                start = used
+                for r in range(vstart[a], vstart[a] + vcount[a]):
+                    f = refs[r] >> 2
+                    if falive[f] and not (F[f, 0] == b or F[f, 1] == b or F[f, 2] == b):
+                        refs[used] = refs[r]
+                        used += 1
+                for r in range(vstart[b], vstart[b] + vcount[b]):
+                    f = refs[r] >> 2
+                    if not falive[f]:
+                        continue
+                    if F[f, 0] == a or F[f, 1] == a or F[f, 2] == a:
+                        falive[f] = False
+                        n_alive -= 1
+                        continue
+                    F[f, refs[r] & 3] = a
+                    refs[used] = refs[r]
+                    used += 1
+                cnt = used - start
+                if cnt <= vcount[a]:  # fits where a's list was: no growth
+                    for r in range(cnt):
+                        refs[vstart[a] + r] = refs[start + r]
+                    used = start
+                else:
+                    vstart[a] = start
+                vcount[a] = cnt
+                vcount[b] = 0
+                border[a] = border[a] or border[b]
+                V[a, 0], V[a, 1], V[a, 2] = p[0], p[1], p[2]
+                for c in range(10):
+                    Q[a, c] += Q[b, c]
+                nxt0[tail[a]] = head[b]
+                tail[a] = tail[b]
+                # New errors for the edges at a, each computed once for its two
+                # faces (the edge opposite a keeps its error).
+                estamp += 1
+                clock += 1
+                for r in range(vstart[a], vstart[a] + vcount[a]):
+                    f = refs[r] >> 2
+                    k0 = refs[r] & 3
+                    dirty[f] = True
+                    vtime[F[f, 0]] = clock
+                    vtime[F[f, 1]] = clock
+                    vtime[F[f, 2]] = clock
+                    for side in range(2):
+                        w = F[f, (k0 + 1) % 3] if side == 0 else F[f, (k0 + 2) % 3]
+                        if emark[w] != estamp:
+                            emark[w] = estamp
+                            ebuf[w] = _edge_error_jit(Q, V, border, a, w)[0]
+                        err[f, k0 if side == 0 else (k0 + 2) % 3] = ebuf[w]
+                    err[f, 3] = min(err[f, 0], min(err[f, 1], err[f, 2]))
+                n_coll += 1
+                break
+            if n_alive <= target:
+                for jj in range(ii + 1, n_act):  # the rest, unvisited
+                    act[k] = act[jj]
+                    k += 1
+                break
+        n_act = k
+        if n_coll == 0 and not waiting:
+            break  # every edge was tried and refused: later sweeps would repeat this one
+    F64[:, :] = F
+    return falive, reasons, sweeps, counts
+
+
+def _ring_topology(F, vstart, vcount, refs, border, keep, with_fans):  # pragma: no cover - compiled
+    """Edge and vertex topology in one pass over the vertex rings (``refs``).
+
+    The counts of :func:`mcube.topology.edge_stats` and
+    :func:`mcube.topology.nonmanifold_vertices`: each undirected edge is
+    counted at its lower vertex, where every face using it is seen, and a
+    vertex is non-manifold when its faces, linked across the edges through
+    it, form more than one fan. Flags (in place) the vertices on open edges
+    (``border``) and on edges that are not manifold and consistently
+    oriented (``keep``: the decimation leaves those alone).
+
+    Returns ``(n_open, n_nonmanifold, n_misoriented, n_nonmanifold_vertices)``;
+    the fans (half the work) are only counted ``with_fans``, else the last
+    count is 0.
+    """
+    nv = vstart.shape[0]
+    uf = np.empty(refs.shape[0], np.int64)  # union-find over each vertex's own slice
+    seen = np.full(nv, -1, np.int64)  # the vertex whose ring last met w ...
+    firstc = np.empty(nv, np.int64)  # ... at this slot
+    cnt = np.zeros(nv, np.int64)
+    fwd = np.zeros(nv, np.int64)
+    n_open = 0
+    n_nm = 0
+    n_mis = 0
+    n_nmv = 0
+    for v in range(nv):
+        s0 = vstart[v]
+        s1 = s0 + vcount[v]
+        fans = s1 - s0
+        for x in range(s0, s1):
+            uf[x] = x
+        for x in range(s0, s1):
+            f = refs[x] >> 2
+            k = refs[x] & 3
+            for side in range(2):
+                w = F[f, (k + 1) % 3] if side == 0 else F[f, (k + 2) % 3]
+                if seen[w] != v:
+                    seen[w] = v
+                    firstc[w] = x
+                    cnt[w] = 0
+                    fwd[w] = 0
+                elif with_fans:
+                    # x's face shares the edge (v, w) with an earlier one: same fan
+                    rx = x
+                    while uf[rx] != rx:
+                        rx = uf[rx]
+                    ry = firstc[w]
+                    while uf[ry] != ry:
+                        ry = uf[ry]
+                    if rx != ry:
+                        uf[rx] = ry
+                        fans -= 1
+                cnt[w] += 1
+                if side == 0:
+                    fwd[w] += 1  # v -> w runs low -> high when w > v
+        for x in range(s0, s1):
+            f = refs[x] >> 2
+            k = refs[x] & 3
+            for side in range(2):
+                w = F[f, (k + 1) % 3] if side == 0 else F[f, (k + 2) % 3]
+                if w <= v or cnt[w] == 0:
+                    continue
+                if cnt[w] == 1:
+                    n_open += 1
+                    border[v] = True
+                    border[w] = True
+                elif cnt[w] > 2:
+                    n_nm += 1
+                    keep[v] = True
+                    keep[w] = True
+                elif fwd[w] != 1:
+                    n_mis += 1
+                    keep[v] = True
+                    keep[w] = True
+                cnt[w] = 0  # counted once
+        if with_fans and fans > 1:
+            n_nmv += 1
+    return n_open, n_nm, n_mis, n_nmv
+
+
+def _topology_kernel(F, nv):  # pragma: no cover - compiled
+    """:func:`_ring_topology` of a face array: ``(border, keep, counts)``.
+
+    Faces with a repeated index are left out (they have no fan to speak of).
+    """
+    m = F.shape[0]
+    ok = np.ones(m, np.bool_)
+    for f in range(m):
+        ok[f] = F[f, 0] != F[f, 1] and F[f, 1] != F[f, 2] and F[f, 0] != F[f, 2]
+    vstart = np.zeros(nv, np.int32)
+    vcount = np.zeros(nv, np.int32)
+    refs = np.empty(3 * m, np.int32)
+    _build_refs_jit(F, ok, vstart, vcount, refs)
+    border = np.zeros(nv, np.bool_)
+    keep = np.zeros(nv, np.bool_)
+    counts = np.zeros(4, np.int64)
+    counts[0], counts[1], counts[2], counts[3] = _ring_topology_jit(F, vstart, vcount, refs, border, keep, True)
+    return border, keep, counts
+
+
+def _cluster_rep_kernel(head, tail, nxt0, n0):  # pragma: no cover - compiled
+    """For each input vertex, the current vertex whose cluster holds it (-1 if none)."""
+    rep = np.full(n0, -1, np.int64)
+    for i in range(head.shape[0]):
+        o = head[i]
+        while o != -1:
+            rep[o] = i
+            if o == tail[i]:
+                break
+            o = nxt0[o]
+    return rep
 
 
 _COMPILED: dict = {}
@@ -422,174 +705,14 @@ def _jit(fn):
     if fn.__name__ not in _COMPILED:
         import numba
 
-        _tri()
-
+        _bind_helpers()
         _COMPILED[fn.__name__] = numba.njit(cache=True, nogil=True)(fn)
     return _COMPILED[fn.__name__]
 
 
 # ----------------------------------------------------------------------------
-# Helpers (vectorised NumPy)
-# ----------------------------------------------------------------------------
-
-
-def _edge_flags(F: np.ndarray, nv: int):
-    """Boundary vertices, vertices on non-manifold edges, and the two edge counts.
-
-    Edge use counts come from a sparse matrix of half-edges plus its
-    transpose (summing duplicates is a counting sort, cheaper than sorting
-    all edge keys).
-    """
-    from scipy.sparse import csr_matrix
-
-    a = F.ravel()
-    b = F[:, [1, 2, 0]].ravel()
-    H = csr_matrix((np.ones(a.size, dtype=np.int32), (a, b)), shape=(nv, nv))
-    C = (H + H.T).tocoo()
-    upper = C.row < C.col  # each undirected edge once
-    r, c, n = C.row[upper], C.col[upper], C.data[upper]
-    border = np.zeros(nv, dtype=bool)
-    border[r[n == 1]] = True
-    border[c[n == 1]] = True
-    nm = np.zeros(nv, dtype=bool)
-    nm[r[n > 2]] = True
-    nm[c[n > 2]] = True
-    return border, nm, int(np.count_nonzero(n == 1)), int(np.count_nonzero(n > 2))
-
-
-@dataclass(frozen=True)
-class _Defects:
-    boundary: int
-    nonmanifold_edges: int
-    misoriented: int
-    nonmanifold_vertices: int
-
-    def not_worse_than(self, other: "_Defects") -> bool:
-        return (
-            self.boundary <= other.boundary
-            and self.nonmanifold_edges <= other.nonmanifold_edges
-            and self.misoriented <= other.misoriented
-            and self.nonmanifold_vertices <= other.nonmanifold_vertices
-        )
-
-
-def _defects(F: np.ndarray, nv: int) -> _Defects:
-    es = edge_stats(F, nv)
-    return _Defects(es.boundary_edges, es.nonmanifold_edges, es.misoriented_edges, nonmanifold_vertices(F, nv))
-
-
-def _compact(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    used = np.zeros(V.shape[0], dtype=bool)
-    used[F.ravel()] = True
-    remap = np.cumsum(used) - 1
-    return V[used], remap[F]
-
-
-@dataclass
-class _State:
-    """A valid mesh during decimation, with what each vertex carries.
-
-    ``oid``: its id in the (compacted) input; ``head``/``tail``: the linked
-    list (through the shared ``nxt0``) of input vertices merged into it.
-    """
-
-    V: np.ndarray
-    F: np.ndarray
-    frozen: np.ndarray
-    border: np.ndarray
-    oid: np.ndarray
-    head: np.ndarray
-    tail: np.ndarray
-    nxt0: np.ndarray | None = None  # the shared cluster links (set by _rounds)
-
-
-def _one_round(st: _State, target, agg, overshoot, tol, spacing, ref):
-    """fast-simplification proposes, the replay kernel disposes.
-
-    ``overshoot`` faces are asked of fast-simplification beyond ``target``:
-    it believes its refused collapses happened, so without the margin it stops
-    short; the replay stops at ``target`` anyway. ``ref`` is the input
-    ``(V0, F0, rptr0, ridx0, nxt0)``; ``nxt0`` is updated in place.
-    """
-    import fast_simplification
-
-    V, F = st.V, st.F
-    fs_target = max(4, int(target) - int(overshoot))
-    _, _, coll = fast_simplification.simplify(V, F, target_count=fs_target, agg=agg, return_collapses=True)
-    coll = np.ascontiguousarray(coll, dtype=np.int64).reshape(-1, 2)
-    Q, fn0 = _jit(_quadric_kernel)(V, F)
-    Vw, Fw = V.copy(), F.copy()
-    head, tail = st.head.copy(), st.tail.copy()
-    V0, F0, rptr0, ridx0, nxt0 = ref
-    falive, applied, reasons, border_w = _jit(_replay_kernel)(
-        Vw, Fw, Q, coll, st.frozen, st.border, int(target), fn0,
-        float(tol), float(spacing), V0, F0, rptr0, ridx0, head, tail, nxt0,
-    )
-    Fk = Fw[falive]
-    used = np.zeros(V.shape[0], dtype=bool)
-    used[Fk.ravel()] = True
-    remap = np.cumsum(used) - 1
-    out = _State(Vw[used], remap[Fk], st.frozen[used], border_w[used], st.oid[used], head[used], tail[used])
-    return out, reasons
-
-
-# ----------------------------------------------------------------------------
 # Distances for max_error_mm
 # ----------------------------------------------------------------------------
-
-
-def _tri_dist2_xyz(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz):  # pragma: no cover - compiled
-    """Squared distance from point p to triangle (a, b, c); Ericson, Real-Time Collision Detection 5.1.5."""
-    abx, aby, abz = bx - ax, by - ay, bz - az
-    acx, acy, acz = cx - ax, cy - ay, cz - az
-    apx, apy, apz = px - ax, py - ay, pz - az
-    d1 = abx * apx + aby * apy + abz * apz
-    d2 = acx * apx + acy * apy + acz * apz
-    if d1 <= 0.0 and d2 <= 0.0:
-        qx, qy, qz = ax, ay, az
-    else:
-        bpx, bpy, bpz = px - bx, py - by, pz - bz
-        d3 = abx * bpx + aby * bpy + abz * bpz
-        d4 = acx * bpx + acy * bpy + acz * bpz
-        cpx, cpy, cpz = px - cx, py - cy, pz - cz
-        d5 = abx * cpx + aby * cpy + abz * cpz
-        d6 = acx * cpx + acy * cpy + acz * cpz
-        vc = d1 * d4 - d3 * d2
-        vb = d5 * d2 - d1 * d6
-        va = d3 * d6 - d5 * d4
-        if d3 >= 0.0 and d4 <= d3:
-            qx, qy, qz = bx, by, bz
-        elif d6 >= 0.0 and d5 <= d6:
-            qx, qy, qz = cx, cy, cz
-        elif vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
-            t = d1 / (d1 - d3)
-            qx, qy, qz = ax + t * abx, ay + t * aby, az + t * abz
-        elif vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
-            t = d2 / (d2 - d6)
-            qx, qy, qz = ax + t * acx, ay + t * acy, az + t * acz
-        elif va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
-            t = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-            qx = bx + t * (cx - bx)
-            qy = by + t * (cy - by)
-            qz = bz + t * (cz - bz)
-        else:
-            den = va + vb + vc
-            if den == 0.0:  # a zero-area triangle: its vertices are the best we have
-                qx, qy, qz = ax, ay, az
-            else:
-                v = vb / den
-                w = vc / den
-                qx = ax + abx * v + acx * w
-                qy = ay + aby * v + acy * w
-                qz = az + abz * v + acz * w
-    dx, dy, dz = px - qx, py - qy, pz - qz
-    return dx * dx + dy * dy + dz * dz
-
-
-def _tri_dist2(px, py, pz, V, i, j, k):  # pragma: no cover - compiled
-    """Squared distance from a point to triangle (V[i], V[j], V[k])."""
-    return _tri_dist2_xyz_jit(px, py, pz, V[i, 0], V[i, 1], V[i, 2],
-                              V[j, 0], V[j, 1], V[j, 2], V[k, 0], V[k, 1], V[k, 2])
 
 
 def _cluster_dist2(qx, qy, qz, o, nxt0, rptr0, ridx0, V0, F0, stop2):  # pragma: no cover - compiled
@@ -601,7 +724,7 @@ def _cluster_dist2(qx, qy, qz, o, nxt0, rptr0, ridx0, V0, F0, stop2):  # pragma:
     while o != -1:
         for r in range(rptr0[o], rptr0[o + 1]):
             g = ridx0[r]
-            d = _tri_dist2_jit(qx, qy, qz, V0, F0[g, 0], F0[g, 1], F0[g, 2])
+            d = _closest_sq_jit(qx, qy, qz, V0, F0[g, 0], F0[g, 1], F0[g, 2])
             if d < best:
                 best = d
                 if best <= stop2:
@@ -610,12 +733,12 @@ def _cluster_dist2(qx, qy, qz, o, nxt0, rptr0, ridx0, V0, F0, stop2):  # pragma:
     return best
 
 
-def _tol_check(a, b, p, fan, fanv, nf, V, F, falive, refs, vstart, vcount,
+def _tol_check(a, b, p, fanV, fanv, nf, V, F, falive, refs, vstart, vcount,
                V0, F0, rptr0, ridx0, head, nxt0, tol2, spacing):  # pragma: no cover - compiled
     """Would collapsing b into a (at p) keep the surface within the tolerance of the input?
 
-    ``fan[:nf]`` are the faces around the merged vertex after the collapse
-    (coordinates, p substituted; ``fanv`` their other vertex ids, -1 at p).
+    ``fanV[3t:3t+3]`` (``t < nf``) are the corners of the faces around the merged
+    vertex after the collapse (p substituted; ``fanv`` their other vertex ids, -1 at p).
     Upper bounds only (exact distances to particular faces), so a pass is
     safe and a refusal may be conservative:
 
@@ -653,10 +776,7 @@ def _tol_check(a, b, p, fan, fanv, nf, V, F, falive, refs, vstart, vcount,
                         qz = 0.5 * (V0[o, 2] + V0[k1, 2])
                     best = np.inf
                     for t in range(nf):
-                        d = _tri_dist2_xyz_jit(qx, qy, qz,
-                                               fan[t, 0, 0], fan[t, 0, 1], fan[t, 0, 2],
-                                               fan[t, 1, 0], fan[t, 1, 1], fan[t, 1, 2],
-                                               fan[t, 2, 0], fan[t, 2, 1], fan[t, 2, 2])
+                        d = _closest_sq_jit(qx, qy, qz, fanV, 3 * t, 3 * t + 1, 3 * t + 2)
                         if d < best:
                             best = d
                             if best <= tol2:
@@ -669,11 +789,11 @@ def _tol_check(a, b, p, fan, fanv, nf, V, F, falive, refs, vstart, vcount,
                                 if w < 0 or best <= tol2:
                                     continue
                                 for rr in range(vstart[w], vstart[w] + vcount[w]):
-                                    f = refs[rr]
+                                    f = refs[rr] >> 2
                                     if not falive[f] or F[f, 0] == a or F[f, 1] == a or F[f, 2] == a \
                                             or F[f, 0] == b or F[f, 1] == b or F[f, 2] == b:
                                         continue
-                                    d = _tri_dist2_jit(qx, qy, qz, V, F[f, 0], F[f, 1], F[f, 2])
+                                    d = _closest_sq_jit(qx, qy, qz, V, F[f, 0], F[f, 1], F[f, 2])
                                     if d < best:
                                         best = d
                                         if best <= tol2:
@@ -701,21 +821,19 @@ def _tol_check(a, b, p, fan, fanv, nf, V, F, falive, refs, vstart, vcount,
                 for t in range(nf):
                     if fanv[t, 0] != w and fanv[t, 1] != w and fanv[t, 2] != w:
                         continue
-                    d = _tri_dist2_xyz_jit(px, py, pz, fan[t, 0, 0], fan[t, 0, 1], fan[t, 0, 2],
-                                           fan[t, 1, 0], fan[t, 1, 1], fan[t, 1, 2],
-                                           fan[t, 2, 0], fan[t, 2, 1], fan[t, 2, 2])
+                    d = _closest_sq_jit(px, py, pz, fanV, 3 * t, 3 * t + 1, 3 * t + 2)
                     if d < best:
                         best = d
                         if best <= tol2:
                             break
                 if best > tol2:
                     for r in range(vstart[w], vstart[w] + vcount[w]):
-                        f = refs[r]
+                        f = refs[r] >> 2
                         if not falive[f]:
                             continue
                         if F[f, 0] == a or F[f, 1] == a or F[f, 2] == a or F[f, 0] == b or F[f, 1] == b or F[f, 2] == b:
                             continue
-                        d = _tri_dist2_jit(px, py, pz, V, F[f, 0], F[f, 1], F[f, 2])
+                        d = _closest_sq_jit(px, py, pz, V, F[f, 0], F[f, 1], F[f, 2])
                         if d < best:
                             best = d
                             if best <= tol2:
@@ -725,21 +843,22 @@ def _tol_check(a, b, p, fan, fanv, nf, V, F, falive, refs, vstart, vcount,
                 o = nxt0[o]
     # new faces: lattice points against the input near their corners' clusters
     for t in range(nf):
+        c0, c1, c2 = 3 * t, 3 * t + 1, 3 * t + 2
         L = 0.0
         for j in range(3):
             k = (j + 1) % 3
-            dx = fan[t, j, 0] - fan[t, k, 0]
-            dy = fan[t, j, 1] - fan[t, k, 1]
-            dz = fan[t, j, 2] - fan[t, k, 2]
+            dx = fanV[3 * t + j, 0] - fanV[3 * t + k, 0]
+            dy = fanV[3 * t + j, 1] - fanV[3 * t + k, 1]
+            dz = fanV[3 * t + j, 2] - fanV[3 * t + k, 2]
             L = max(L, math.sqrt(dx * dx + dy * dy + dz * dz))
         m = min(64, max(1, int(math.ceil(L / spacing))))
         for i in range(m + 1):
             for jj in range(m + 1 - i):
                 u = i / m
                 w_ = jj / m
-                qx = fan[t, 0, 0] + (fan[t, 1, 0] - fan[t, 0, 0]) * u + (fan[t, 2, 0] - fan[t, 0, 0]) * w_
-                qy = fan[t, 0, 1] + (fan[t, 1, 1] - fan[t, 0, 1]) * u + (fan[t, 2, 1] - fan[t, 0, 1]) * w_
-                qz = fan[t, 0, 2] + (fan[t, 1, 2] - fan[t, 0, 2]) * u + (fan[t, 2, 2] - fan[t, 0, 2]) * w_
+                qx = fanV[c0, 0] + (fanV[c1, 0] - fanV[c0, 0]) * u + (fanV[c2, 0] - fanV[c0, 0]) * w_
+                qy = fanV[c0, 1] + (fanV[c1, 1] - fanV[c0, 1]) * u + (fanV[c2, 1] - fanV[c0, 1]) * w_
+                qz = fanV[c0, 2] + (fanV[c1, 2] - fanV[c0, 2]) * u + (fanV[c2, 2] - fanV[c0, 2]) * w_
                 best = _cluster_dist2_jit(qx, qy, qz, head[a], nxt0, rptr0, ridx0, V0, F0, tol2)
                 if best > tol2:
                     best = min(best, _cluster_dist2_jit(qx, qy, qz, head[b], nxt0, rptr0, ridx0, V0, F0, tol2))
@@ -752,9 +871,9 @@ def _tol_check(a, b, p, fan, fanv, nf, V, F, falive, refs, vstart, vcount,
                 if best > tol2:
                     return False
         # and the centroid, which the final check samples too
-        qx = (fan[t, 0, 0] + fan[t, 1, 0] + fan[t, 2, 0]) / 3.0
-        qy = (fan[t, 0, 1] + fan[t, 1, 1] + fan[t, 2, 1]) / 3.0
-        qz = (fan[t, 0, 2] + fan[t, 1, 2] + fan[t, 2, 2]) / 3.0
+        qx = (fanV[c0, 0] + fanV[c1, 0] + fanV[c2, 0]) / 3.0
+        qy = (fanV[c0, 1] + fanV[c1, 1] + fanV[c2, 1]) / 3.0
+        qz = (fanV[c0, 2] + fanV[c1, 2] + fanV[c2, 2]) / 3.0
         best = _cluster_dist2_jit(qx, qy, qz, head[a], nxt0, rptr0, ridx0, V0, F0, tol2)
         if best > tol2:
             best = min(best, _cluster_dist2_jit(qx, qy, qz, head[b], nxt0, rptr0, ridx0, V0, F0, tol2))
@@ -769,21 +888,31 @@ def _tol_check(a, b, p, fan, fanv, nf, V, F, falive, refs, vstart, vcount,
 
 #: Compiled helpers. numba resolves globals when it compiles a kernel, so
 #: these are bound (by :func:`_jit`) before any kernel is built.
-_tri_dist2_xyz_jit = None
-_tri_dist2_jit = None
+_closest_sq_jit = None
 _cluster_dist2_jit = None
 _tol_check_jit = None
+_edge_error_jit = None
+_build_refs_jit = None
+_init_kernel_jit = None
+_ring_topology_jit = None
 
 
-def _tri():
-    global _tri_dist2_jit, _tri_dist2_xyz_jit, _cluster_dist2_jit, _tol_check_jit
-    if _tri_dist2_jit is None:
+def _bind_helpers():
+    global _closest_sq_jit, _cluster_dist2_jit, _tol_check_jit
+    global _edge_error_jit, _build_refs_jit, _init_kernel_jit, _ring_topology_jit
+    if _tol_check_jit is None:
         import numba
 
-        _tri_dist2_xyz_jit = numba.njit(cache=True, inline="always")(_tri_dist2_xyz)
-        _tri_dist2_jit = numba.njit(cache=True, inline="always")(_tri_dist2)
+        # the exact point-to-triangle distance lives in deviation.py (already compiled there)
+        from .deviation import _closest_sq
+
+        _closest_sq_jit = _closest_sq
         _cluster_dist2_jit = numba.njit(cache=True)(_cluster_dist2)
         _tol_check_jit = numba.njit(cache=True)(_tol_check)
+        _edge_error_jit = numba.njit(cache=True, inline="always")(_edge_error)
+        _build_refs_jit = numba.njit(cache=True)(_build_refs)
+        _ring_topology_jit = numba.njit(cache=True)(_ring_topology)
+        _init_kernel_jit = numba.njit(cache=True)(_init_kernel)
 
 
 def surface_samples(vertices: np.ndarray, faces: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, float]:
@@ -842,7 +971,7 @@ def _ring_bound_kernel(P, near, rptr, ridx, V, F):  # pragma: no cover - compile
             v = near[i, c]
             for r in range(rptr[v], rptr[v + 1]):
                 f = ridx[r]
-                d = _tri_dist2_jit(P[i, 0], P[i, 1], P[i, 2], V, F[f, 0], F[f, 1], F[f, 2])
+                d = _closest_sq_jit(P[i, 0], P[i, 1], P[i, 2], V, F[f, 0], F[f, 1], F[f, 2])
                 if d < best:
                     best = d
         out[i] = math.sqrt(best)
@@ -907,9 +1036,9 @@ def _face_bound_kernel(VA, FA, cand, rep, VB, FB, rptr, ridx, cap, max_depth):  
             near2 = np.inf
             for ci in range(nc):
                 t = cf[ci]
-                d0 = _tri_dist2_jit(Vt[0, 0], Vt[0, 1], Vt[0, 2], VB, FB[t, 0], FB[t, 1], FB[t, 2])
-                d1 = _tri_dist2_jit(Vt[1, 0], Vt[1, 1], Vt[1, 2], VB, FB[t, 0], FB[t, 1], FB[t, 2])
-                d2 = _tri_dist2_jit(Vt[2, 0], Vt[2, 1], Vt[2, 2], VB, FB[t, 0], FB[t, 1], FB[t, 2])
+                d0 = _closest_sq_jit(Vt[0, 0], Vt[0, 1], Vt[0, 2], VB, FB[t, 0], FB[t, 1], FB[t, 2])
+                d1 = _closest_sq_jit(Vt[1, 0], Vt[1, 1], Vt[1, 2], VB, FB[t, 0], FB[t, 1], FB[t, 2])
+                d2 = _closest_sq_jit(Vt[2, 0], Vt[2, 1], Vt[2, 2], VB, FB[t, 0], FB[t, 1], FB[t, 2])
                 w = max(d0, max(d1, d2))
                 if w < b:
                     b = w
@@ -1049,6 +1178,7 @@ def decimate(
     target_faces: int | None = None,
     max_error_mm: float | None = None,
     aggressiveness: float = 7.0,
+    frozen: np.ndarray | None = None,
 ) -> DecimationResult:
     """Quadric edge-collapse decimation that keeps a closed mesh closed and manifold.
 
@@ -1067,20 +1197,24 @@ def decimate(
         to 99 %); with a face target, stops at whichever comes first.
     aggressiveness : float, default 7.0
         fast-simplification's ``agg``: lower is slower and more careful.
+    frozen : array of bool, optional
+        One flag per input vertex: flagged vertices neither move nor merge,
+        so faces whose three corners are all frozen come out unchanged.
 
     Returns
     -------
     DecimationResult
         ``.mesh`` (label, name, colour and space carried over), the achieved
-        reduction and warnings. The mesh is never torn: when the input is
-        closed and manifold, so is the output; otherwise no defect count
-        (open, non-manifold or misoriented edges, non-manifold vertices) grows.
+        reduction, warnings and ``.vertex_map``. The mesh is never torn: when
+        the input is closed and manifold, so is the output; otherwise no
+        defect count (open, non-manifold or misoriented edges, non-manifold
+        vertices) grows.
 
     Raises
     ------
     UsageError
         Reduction outside ``[0, 1)``, non-positive ``target_faces`` or
-        ``max_error_mm``.
+        ``max_error_mm``, a ``frozen`` mask of the wrong length.
     """
     if not (0.0 <= float(reduction) < 1.0) or not math.isfinite(float(reduction)):
         raise UsageError(f"--decimate must be in [0, 1) (fraction of faces removed), got {reduction}")
@@ -1088,6 +1222,10 @@ def decimate(
         raise UsageError(f"--target-faces must be at least 4, got {target_faces}")
     if max_error_mm is not None and not (float(max_error_mm) > 0 and math.isfinite(float(max_error_mm))):
         raise UsageError(f"--max-error must be a positive distance in mm, got {max_error_mm}")
+    if frozen is not None:
+        frozen = np.asarray(frozen, dtype=bool).ravel()
+        if frozen.shape[0] != mesh.n_vertices:
+            raise UsageError(f"frozen mask has {frozen.shape[0]} entries for {mesh.n_vertices} vertices")
 
     n_in = mesh.n_faces
     if target_faces is not None:
@@ -1100,74 +1238,74 @@ def decimate(
         target = n_in
     target = max(target, 4)
     warnings: list[str] = []
+    center = mesh.vertices.mean(axis=0) if mesh.n_vertices else np.zeros(3)
 
-    def result(V, F, rounds=0, skipped=0, err=None):
+    def result(V, F, vmap, sweeps=0, skipped=0, err=None, run=None):
         V = V + center
+        if run is not None:
+            # vertices that absorbed nothing have not moved: bit for bit
+            single = run.head == run.tail
+            V[single] = mesh.vertices[kept[run.oid[single]]]
         out = mesh.copy_with(vertices=V, faces=F, normals=_normals_like(mesh, V, F))
         red = 1.0 - F.shape[0] / n_in if n_in else 0.0
-        return DecimationResult(out, n_in, int(F.shape[0]), int(target), red, err, rounds, skipped, warnings)
+        return DecimationResult(out, n_in, int(F.shape[0]), int(target), red, err, sweeps, skipped, warnings, vmap)
 
-    center = mesh.vertices.mean(axis=0) if mesh.n_vertices else np.zeros(3)
     if n_in == 0 or target >= n_in:
-        return result(mesh.vertices - center, mesh.faces)
+        return result(mesh.vertices - center, mesh.faces, np.arange(mesh.n_vertices, dtype=np.int64))
 
     # Centred coordinates: patient-space meshes sit hundreds of mm from the
     # origin, and the quadrics' d^2 terms would eat the digits otherwise.
-    V0 = np.ascontiguousarray(mesh.vertices - center)
+    V0 = np.ascontiguousarray(mesh.vertices - center, dtype=np.float64)
     F0 = np.ascontiguousarray(mesh.faces, dtype=np.int64)
-    V0, F0 = _compact(V0, F0)  # unused vertices would shift fast-simplification's numbering
-    border, frozen, n_open, n_nm = _edge_flags(F0, V0.shape[0])
-    if n_open or n_nm:
-        warnings.append(
-            f"decimation input is not closed and manifold ({n_open} open, {n_nm} non-manifold edges); "
-            "those edges are kept as they are"
-        )
-
+    V0, F0, kept = _compact(V0, F0)  # unused vertices would only cost time
     n0 = V0.shape[0]
+    locked = np.zeros(n0, dtype=bool) if frozen is None else np.ascontiguousarray(frozen[kept])
+
+    def vertex_map(run):
+        vm = np.full(mesh.n_vertices, -1, dtype=np.int64)
+        vm[kept] = run.rep
+        return vm
+
     if max_error_mm is None:  # the input's vertex-face lists serve the tolerance checks only
         rptr0, ridx0 = np.zeros(n0 + 1, np.int64), np.zeros(0, np.int64)
     else:
         rptr0, ridx0 = _vertex_face_csr(F0, n0)
-    ids = np.arange(n0)
-    start = _State(V0, F0, frozen, border, ids, ids.copy(), ids.copy())
-    tol = np.inf if max_error_mm is None else float(max_error_mm)
-    # Output samples about one input edge apart (a voxel or so): as dense as
-    # the input surface itself.
-    spacing = float(np.median(np.linalg.norm(V0[F0[:, 1]] - V0[F0[:, 0]], axis=1)))
+    ref = (V0, F0, rptr0, ridx0)
     err = None
     if max_error_mm is None:
-        states, skipped = _rounds(start, target, float(aggressiveness), tol, spacing, (V0, F0, rptr0, ridx0))
-        st = _last_valid(states, F0, n0)
+        run = _run(V0, F0, locked, target, float(aggressiveness), np.inf, 0.0, ref)
     else:
-        # The replay keeps each collapse within the tolerance locally; the
-        # whole result is then measured, and redone tighter if it exceeds it.
+        # Output samples about one input edge apart (a voxel or so): as dense
+        # as the input surface itself.
+        spacing = float(np.median(np.linalg.norm(V0[F0[:, 1]] - V0[F0[:, 0]], axis=1)))
         dev = _Deviation(V0, F0, spacing, rptr0, ridx0)
-        st, skipped = start, 0
-        # A margin: the local checks look at the merged clusters closely and
-        # at their neighbours' vertices only, so a few spots can end up
-        # slightly beyond what they saw.
-        tol *= 0.9
-        for attempt in range(3):
-            states, skipped = _rounds(start, target, float(aggressiveness), tol, spacing, (V0, F0, rptr0, ridx0))
-            cand = _last_valid(states, F0, n0)
-            a_faces, b_faces = _changed_faces(cand, F0, n0)
-            rep = _jit(_cluster_rep_kernel)(cand.head, cand.tail, cand.nxt0, n0)
-            err = dev(cand.V, cand.F, float(max_error_mm), a_faces, b_faces, rep)
-            if err <= max_error_mm:
-                st = cand
-                break
-            log.debug("decimation attempt %d: %.4f mm > %.4f mm, retrying tighter", attempt + 1, err, max_error_mm)
-            tol *= 0.75
-        else:
-            err, states = 0.0, [start]
-            warnings.append(f"decimation could not stay within {max_error_mm:g} mm; the mesh was left undecimated")
-    V, F = st.V, st.F
-    if F.shape[0] > target * 1.01 + 2 and max_error_mm is None:
+        run, err = _bounded_run(V0, F0, locked, target, n_in, float(aggressiveness), float(max_error_mm), ref, dev)
+        if run is None:
+            warnings.insert(0, f"decimation could not stay within {max_error_mm:g} mm; the mesh was left undecimated")
+            run, err = _Run.identity(V0, F0, _defects(F0, n0)), 0.0
+        elif run.F.shape[0] > target * 1.01 + 2:
+            warnings.insert(0, f"decimation stopped at {1 - run.F.shape[0] / n_in:.1%} reduction to stay within "
+                               f"{max_error_mm:g} mm of its input")
+    d_in = run.defects_in  # (its non-manifold vertices are not counted: see below)
+    if d_in.boundary or d_in.nonmanifold_edges or d_in.misoriented:
+        warnings.insert(0, f"decimation input is not closed, manifold and oriented ({d_in.boundary} open, "
+                           f"{d_in.nonmanifold_edges} non-manifold, {d_in.misoriented} misoriented edges); "
+                           "those edges are kept as they are")
+    d_out = _defects(run.F, run.V.shape[0]) if run.sweeps else _Defects(0, 0, 0, 0)
+    torn = d_out != _Defects(0, 0, 0, 0) and not d_out.not_worse_than(_defects(F0, n0))
+    if torn:
+        # Never expected (every collapse is checked), never returned either.
+        log.debug("decimation result failed its topology check: %s", d_out)
+        run = _Run.identity(V0, F0, d_in)
+    V, F = run.V, run.F
+    if F.shape[0] > target * 1.01 + 2 and (max_error_mm is None or torn):
         reached = 1.0 - F.shape[0] / n_in
         asked = 1.0 - target / n_in
         msg = f"decimation stopped at {reached:.1%} reduction (asked {asked:.1%}) to keep the surface closed and manifold"
         # A closed component cannot go below a tetrahedron without vanishing.
         if F.shape[0]:
+            from ..topology import face_components
+
             _, lab = face_components(F, V.shape[0])
             n_tet = int(np.count_nonzero(np.bincount(lab) == 4))
             if n_tet:
@@ -1175,75 +1313,146 @@ def decimate(
         warnings.append(msg)
     for w in warnings:
         log.warning(w)
-    return result(V, F, len(states) - 1, skipped, err)
+    return result(V, F, vertex_map(run), run.sweeps, run.skipped, err, run)
 
 
-def _rounds(start: _State, target: int, agg: float, tol: float, spacing: float, ref) -> tuple[list[_State], int]:
-    """Rounds of propose-and-replay until the target is met or progress stalls.
+@dataclass
+class _Run:
+    """One decimation: the compacted mesh and which input vertices each vertex carries.
 
-    Returns every state (the input first) and the number of refused collapses.
+    ``oid``: a vertex's id in the (compacted) input; ``head``/``tail``: the
+    linked list (through ``nxt0``) of input vertices merged into it; ``rep``:
+    input vertex -> output vertex.
     """
-    V0, F0, rptr0, ridx0 = ref
-    nxt0 = np.full(V0.shape[0], -1, dtype=np.int64)
-    states = [start]
-    st = start
-    n_in = start.F.shape[0]
-    skipped = 0
-    # First round: a margin of 3 % of the collapses for the ones the replay
-    # will refuse (measured: 1-3 % on CT bone); later rounds learn it.
-    overshoot = int(0.03 * (n_in - target))
-    while len(states) <= MAX_ROUNDS and st.F.shape[0] > target:
-        new, refused = _one_round(st, target, agg, overshoot, tol, spacing, (V0, F0, rptr0, ridx0, nxt0))
-        if new.F.shape[0] >= st.F.shape[0]:
+
+    V: np.ndarray
+    F: np.ndarray
+    oid: np.ndarray
+    head: np.ndarray
+    tail: np.ndarray
+    nxt0: np.ndarray
+    rep: np.ndarray
+    defects_in: "_Defects"
+    sweeps: int = 0
+    skipped: int = 0
+
+    @classmethod
+    def identity(cls, V0, F0, defects_in) -> "_Run":
+        ids = np.arange(V0.shape[0], dtype=np.int64)
+        return cls(V0, F0, ids, ids, ids, np.full(V0.shape[0], -1, np.int64), ids, defects_in)
+
+
+def _bounded_run(V0, F0, locked, target, n_in, agg, max_error, ref, dev):
+    """The smallest face count >= ``target`` whose decimation stays within ``max_error``.
+
+    The collapse order does not depend on the target (a larger target stops
+    the same sequence earlier), so the error grows with the reduction and a
+    bisection on the face count (geometric, to within 5 %) finds the largest
+    reduction the bound allows. Each candidate is measured exactly and
+    two-sided against the input (:class:`_Deviation`). (The kernel's own
+    per-collapse tolerance test took 40-150 s per attempt on the 848 k-face CT
+    bone and then missed the bound; it is not used.) Returns ``(run, error)``,
+    or ``(None, None)`` when even the smallest step exceeds the bound.
+    """
+    n0 = V0.shape[0]
+
+    def attempt(faces):
+        run = _run(V0, F0, locked, faces, agg, np.inf, 0.0, ref)
+        a_faces, b_faces = _changed_faces(run, F0, n0)
+        return run, dev(run.V, run.F, max_error, a_faces, b_faces, run.rep)
+
+    run, err = attempt(target)
+    if err <= max_error:
+        return run, err
+    best, ok_faces, bad_faces = (None, None), n_in, target
+    while ok_faces > 1.05 * bad_faces:
+        mid = int(round(math.sqrt(ok_faces * bad_faces)))
+        if mid >= ok_faces or mid <= bad_faces:
             break
-        skipped += int(refused.sum())
-        # Each refused collapse would have removed two faces.
-        overshoot = min(overshoot + 2 * int(refused.sum()), target // 2)
-        progress = st.F.shape[0] - new.F.shape[0]
-        states.append(new)
-        st = new
-        if progress < 0.001 * n_in:
-            break
-    for s_ in states:
-        s_.nxt0 = nxt0  # lists are walked from head to tail, so later merges do not disturb them
-    return states, skipped
+        run, err = attempt(mid)
+        log.debug("decimation to %d faces: %.4f mm (bound %.4f mm)", mid, err, max_error)
+        if err <= max_error:
+            best, ok_faces = (run, err), mid
+        else:
+            bad_faces = mid
+    return best
 
 
-def _last_valid(states: list[_State], F0, n0) -> _State:
-    """The last state no worse than the input (checked, not assumed); the input itself at worst."""
-    st = states[-1]
-    d_out = _defects(st.F, st.V.shape[0])
-    if d_out == _Defects(0, 0, 0, 0):
-        return st
-    d_in = _defects(F0, n0)
-    for st in reversed(states):
-        if st is states[0] or _defects(st.F, st.V.shape[0]).not_worse_than(d_in):
-            if st is not states[-1]:
-                log.debug("decimation result failed its topology check: %s (input %s)", d_out, d_in)
-            return st
-    return states[0]
+def _run(V0, F0, frozen, target, agg, tol, spacing, ref) -> _Run:
+    """Run the collapse kernel on copies of the (compacted, centred) input.
+
+    ``defects_in`` of the result: the input's edge defects (non-manifold
+    vertices not counted).
+    """
+    n0 = V0.shape[0]
+    V, F = V0.copy(), F0.copy()
+    head = np.arange(n0, dtype=np.int64)
+    tail = head.copy()
+    nxt0 = np.full(n0, -1, dtype=np.int64)
+    Vr, Fr, rptr0, ridx0 = ref
+    # 1000 times the area below which mcube.topology.degenerate_faces calls a face degenerate
+    scale = float(np.ptp(V0, axis=0).max()) if n0 else 1.0
+    min_n2 = (1e-9 * scale * scale) ** 2
+    falive, reasons, sweeps, counts = _jit(_collapse_kernel)(
+        V, F, frozen, int(target), float(agg), MAX_SWEEPS,
+        math.cos(math.radians(MAX_FOLD_DEG)) ** 2, math.cos(math.radians(MAX_TURN_DEG)) ** 2, min_n2,
+        float(tol), float(spacing), Vr, Fr, rptr0, ridx0, head, tail, nxt0,
+    )
+    d_in = _Defects(*[int(c) for c in counts])
+    if reasons[1:].any():
+        log.debug("decimation refusals: locked %d, edge %d, link %d, border %d, turn %d, nan %d, tolerance %d",
+                  *[int(x) for x in reasons])
+    Fk = F[falive]
+    used = np.zeros(n0, dtype=bool)
+    used[Fk.ravel()] = True
+    remap = np.cumsum(used) - 1
+    oid = np.flatnonzero(used)
+    h, t = head[used], tail[used]
+    rep = _jit(_cluster_rep_kernel)(h, t, nxt0, n0)
+    return _Run(V[used], remap[Fk], oid, h, t, nxt0, rep, d_in, int(sweeps), int(reasons.sum()))
 
 
-def _cluster_rep_kernel(head, tail, nxt0, n0):  # pragma: no cover - compiled
-    """For each input vertex, the current vertex whose cluster holds it (-1 if none)."""
-    rep = np.full(n0, -1, np.int64)
-    for i in range(head.shape[0]):
-        o = head[i]
-        while o != -1:
-            rep[o] = i
-            if o == tail[i]:
-                break
-            o = nxt0[o]
-    return rep
+@dataclass(frozen=True)
+class _Defects:
+    boundary: int
+    nonmanifold_edges: int
+    misoriented: int
+    nonmanifold_vertices: int
+
+    def not_worse_than(self, other: "_Defects") -> bool:
+        return (
+            self.boundary <= other.boundary
+            and self.nonmanifold_edges <= other.nonmanifold_edges
+            and self.misoriented <= other.misoriented
+            and self.nonmanifold_vertices <= other.nonmanifold_vertices
+        )
 
 
-def _changed_faces(st: _State, F0, n0):
+def _defects(F: np.ndarray, nv: int) -> _Defects:
+    """The counts :mod:`mcube.topology` reports, from the compiled one-pass kernel."""
+    if F.size == 0:
+        return _Defects(0, 0, 0, 0)
+    counts = _jit(_topology_kernel)(np.ascontiguousarray(F, dtype=np.int64), int(nv))[2]
+    return _Defects(*[int(c) for c in counts])
+
+
+def _compact(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Drop unused vertices; also returns the kept vertices' input ids."""
+    used = np.zeros(V.shape[0], dtype=bool)
+    used[F.ravel()] = True
+    if used.all():
+        return V, F, np.arange(V.shape[0])
+    remap = np.cumsum(used) - 1
+    return V[used], remap[F], np.flatnonzero(used)
+
+
+def _changed_faces(run: _Run, F0, n0):
     """Masks of the input faces and output faces that are not shared unchanged."""
-    single = st.head == st.tail  # vertices that absorbed nothing
+    single = run.head == run.tail  # vertices that absorbed nothing
     untouched = np.zeros(n0, dtype=bool)
-    untouched[st.oid[single]] = True
+    untouched[run.oid[single]] = True
     a_faces = ~untouched[F0].all(axis=1)
-    b_faces = ~single[st.F].all(axis=1)
+    b_faces = ~single[run.F].all(axis=1)
     return a_faces, b_faces
 
 

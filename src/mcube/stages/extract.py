@@ -129,7 +129,7 @@ def extract_surface(
     *,
     inside: Inside | None = None,
     label: int | None = None,
-    engine: str = "skimage",
+    engine: str = "fast",
 ) -> Mesh:
     """Extract the closed isosurface of ``volume`` in world millimetres.
 
@@ -144,8 +144,10 @@ def extract_surface(
         negative), else "above".
     label : int, optional
         For label maps: extract the surface of ``data == label`` at 0.5.
-    engine : {"skimage", "fast"}
-        Marching-cubes implementation (same guarantees).
+    engine : {"fast", "skimage"}
+        Marching-cubes implementation (same guarantees): mcube's numba
+        kernels (default; edge-manifold without merging) or scikit-image's
+        Lewiner marching cubes.
 
     Returns
     -------
@@ -181,34 +183,71 @@ def extract_surface(
     elif data.dtype == np.float64 or data.dtype == np.float16:
         # Both engines compare in float32; resolve ties on the values they see.
         data = data.astype(np.float32)
-    vmin, vmax = data.min(), data.max()
+    # Only the outside extreme is always needed (the pad); the other one
+    # only for the error message.
+    vout = data.min() if inside == "above" else data.max()
     level = tie_free_level(data, iso, inside)
-    if (inside == "above" and not vmax > level) or (inside == "below" and not vmin < level):
-        if vmin == vmax:
-            todo = f"every voxel is {_fmt(vmin)}" + (" (an empty mask)" if volume.kind == "mask" else "") \
-                + "; check that this is the right file"
-        else:
-            todo = "pick an --iso inside that range"
-        raise EmptyResultError(
-            f"no surface at iso {iso:g} ({'inside above' if inside == 'above' else 'inside below'}); "
-            f"values span {_fmt(vmin)}…{_fmt(vmax)}; {todo}"
-        )
+    pad = _pad_value(data, vout, vout, level, inside)
+    a = volume.affine
+    mirrored = bool(np.linalg.det(a[:3, :3]) < 0)
+    if engine == "fast":
+        from .mc_engine import marching_cubes_fast
+
+        # The engine reads the volume in place, with a virtual layer of the
+        # pad around it (no crop or padded copy: its bit-packed first pass
+        # is the bounding box), writes world vertices and winds faces for
+        # the world frame (no second pass over the mesh). Padded grid index
+        # 0 is data index -1.
+        world, faces = marching_cubes_fast(data, level, inside=inside, flip=mirrored, affine=a,
+                                           offset=(-1.0, -1.0, -1.0), pad=pad)
+        if len(faces) == 0:  # with the outside pad, any inside voxel makes a surface
+            _raise_empty(volume, data, iso, inside, vout)
+        return Mesh(world, faces)
     box = _bbox(_inside_mask(data, level, inside))
-    assert box is not None  # guaranteed by the range check above
+    if box is None:
+        _raise_empty(volume, data, iso, inside, vout)
     # One voxel of real data around the inside region keeps the interpolation
     # exact at the crop border; beyond the array we pad with an outside value.
     lo = [max(s.start - 1, 0) for s in box]
     hi = [min(s.stop + 1, n) for s, n in zip(box, data.shape)]
-    crop = data[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
-    pad = _pad_value(data, vmin, vmax, level, inside)
-    block = np.pad(crop, 1, mode="constant", constant_values=pad)
-    verts, faces = marching_cubes_index(block, level, inside, engine)
-    verts += np.asarray(lo, dtype=np.float64) - 1.0
-    a = volume.affine
-    world = verts @ a[:3, :3].T + a[:3, 3]
-    if np.linalg.det(a[:3, :3]) < 0:
-        faces = faces[:, ::-1]
-    return Mesh(world, np.ascontiguousarray(faces))
+    window = tuple(slice(a, b) for a, b in zip(lo, hi))
+    verts, faces = marching_cubes_index(_padded(data[window], pad), level, inside, engine)
+    if mirrored:
+        faces = np.ascontiguousarray(faces[:, ::-1])
+    verts += np.asarray(lo, dtype=np.float64) - 1.0  # block index 0 is data index lo - 1
+    world = verts @ a[:3, :3].T
+    world += a[:3, 3]
+    return Mesh(world, faces)
+
+
+def _raise_empty(volume: Volume, data: np.ndarray, iso: float, inside: Inside, vout) -> None:
+    vmin, vmax = (vout, data.max()) if inside == "above" else (data.min(), vout)
+    if vmin == vmax:
+        todo = f"every voxel is {_fmt(vmin)}" + (" (an empty mask)" if volume.kind == "mask" else "") \
+            + "; check that this is the right file"
+    else:
+        todo = "pick an --iso inside that range"
+    raise EmptyResultError(
+        f"no surface at iso {iso:g} ({'inside above' if inside == 'above' else 'inside below'}); "
+        f"values span {_fmt(vmin)}…{_fmt(vmax)}; {todo}"
+    )
+
+
+def _padded(crop: np.ndarray, pad) -> np.ndarray:
+    """``crop`` with one layer of ``pad`` around it, in one copy.
+
+    The copy keeps the source's memory order (a Fortran-ordered DICOM or
+    NIfTI volume stays Fortran: ``np.pad`` would transpose it, 0.25 s on a
+    CT).
+    """
+    shape = tuple(n + 2 for n in crop.shape)
+    order = "F" if crop.strides[0] < crop.strides[2] else "C"
+    block = np.empty(shape, dtype=crop.dtype, order=order)
+    block[0] = block[-1] = pad
+    block[:, 0] = block[:, -1] = pad
+    block[:, :, 0] = block[:, :, -1] = pad
+    block[1:-1, 1:-1, 1:-1] = crop
+    return block
 
 
 def _fmt(v) -> str:

@@ -395,7 +395,7 @@ def extract_labels(
     preserve_volume: bool = True,
     workers: int | None = None,
     parallel: str = "threads",
-    engine: str = "skimage",
+    engine: str = "fast",
 ) -> list[LabelMesh]:
     """Extract one closed mesh per label of a label map.
 

@@ -14,8 +14,12 @@ agree with it, but:
   split so the cube on the other side can never share such an edge; that
   is where scikit-image's output is non-manifold (two sheets on one edge),
   mostly on 0/1 masks;
-* it reads the array in its own dtype (int16 CT stays int16, no float copy)
-  and in its own memory order (C or Fortran);
+* it reads the array in place, in its own dtype (uint8, int16, float32 or
+  float64; others are cast exactly, see :func:`kernel_dtype`) and memory
+  order (C or Fortran), optionally only a window of it and with a virtual
+  layer of padding around it (``window=``, ``pad=``: no padded copy);
+* it can write world coordinates and world-outward winding directly
+  (``affine=``, ``offset=``, ``flip=``: no second pass over the mesh);
 * it runs in three parallel passes over slabs of the slowest axis, in the
   spirit of VTK's Flying Edges: (1) every grid row's inside/outside states,
   bit-packed (one bit per voxel: 1/16 of an int16 volume), and its
@@ -28,10 +32,11 @@ Winding: triangles are counter-clockwise seen from outside, i.e. the signed
 volume in index space is positive, for both ``inside="above"`` and
 ``inside="below"`` (the latter behaves exactly like negating the data).
 
-numba compiles the kernels once for all dtypes on first use (tens of
-seconds) and caches them on disk (``cache=True``: next to this file when
-writable, otherwise in numba's per-user cache directory, or
-``NUMBA_CACHE_DIR``); later processes load them in about a second.
+numba compiles the kernels once for the four dtypes on first use (about
+20 s; one INFO line says so) and caches them on disk (``cache=True``: next
+to this file when writable, otherwise in numba's per-user cache directory,
+or ``NUMBA_CACHE_DIR``); later processes load them in ~0.05 s, after
+numba's own one-time start-up (~0.2 s, shared by every numba kernel).
 """
 from __future__ import annotations
 
@@ -43,29 +48,38 @@ from functools import lru_cache
 
 # numba's OpenMP layer (GNU libgomp) spins between parallel regions by
 # default; on this 2-core shared machine that was measured to cost 8 ms per
-# region (24 ms per extraction, more than a 128^3 volume takes), against
-# 0.01 ms with passive waiting. Only a default: a user's setting wins, and
-# it has no effect once libgomp is loaded.
+# region, against 0.01 ms with passive waiting. This engine no longer uses
+# numba's parallel regions (see ``_in_threads``), but mcube's other numba
+# kernels do. Only a default: a user's setting wins, and it has no effect
+# once libgomp is loaded.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np  # noqa: E402
 from llvmlite import ir  # noqa: E402
-from numba import njit, prange, types  # noqa: E402
+from numba import njit, types  # noqa: E402
 from numba.extending import intrinsic  # noqa: E402
 
 from ..errors import InputFormatError, UsageError  # noqa: E402
 from .mc_tables import CORNER_OFFSETS, EDGE_CORNERS, FACE_CORNERS, resolved_tables  # noqa: E402
 
-__all__ = ["marching_cubes_fast", "warm_up"]
-
-_LOCK = threading.Lock()
+__all__ = ["marching_cubes_fast", "kernel_dtype", "warm_up"]
 
 
 def _empty():
     return np.zeros((0, 3), np.float64), np.zeros((0, 3), np.int64)
 
 
-def marching_cubes_fast(data: np.ndarray, iso: float, *, inside: str = "above"):
+def marching_cubes_fast(
+    data: np.ndarray,
+    iso: float,
+    *,
+    inside: str = "above",
+    flip: bool = False,
+    affine: np.ndarray | None = None,
+    offset=(0.0, 0.0, 0.0),
+    window: tuple[slice, slice, slice] | None = None,
+    pad: float | None = None,
+):
     """Isosurface of a 3-D array, in index coordinates.
 
     Parameters
@@ -79,11 +93,30 @@ def marching_cubes_fast(data: np.ndarray, iso: float, *, inside: str = "above"):
         The isovalue.
     inside : {"above", "below"}
         Which side is the object: values ``> iso`` or values ``< iso``.
+    flip : bool
+        Wind every triangle the other way (clockwise seen from outside):
+        for callers that map the vertices through a mirroring affine, so
+        the world-space mesh comes out outward without another pass.
+    affine : ndarray (4, 4), optional
+        Map vertices ``x`` (index coordinates plus ``offset``) to
+        ``affine[:3, :3] @ x + affine[:3, 3]`` as they are written, instead
+        of returning index coordinates (saves a pass and an array).
+    offset : sequence of 3 floats
+        Added to the index coordinates first (e.g. a crop's origin).
+    window : tuple of 3 slices (step 1), optional
+        Extract from ``data[window]`` only, read in place (no copy).
+    pad : scalar, optional
+        Surround the (windowed) data by one layer of this value, as if it
+        were ``np.pad(data[window], 1, constant_values=pad)``, without
+        building that array; coordinates are then those of the padded grid.
+        An outside value closes surfaces that reach the border. It must be
+        representable in the data's dtype.
 
     Returns
     -------
     verts : ndarray, shape (N, 3), float64
-        Vertex positions in fractional ``(i, j, k)`` index coordinates.
+        Vertex positions in fractional ``(i, j, k)`` index coordinates (plus
+        ``offset``), or mapped through ``affine``.
     faces : ndarray, shape (M, 3), int64
         Triangles, counter-clockwise seen from outside (positive signed
         volume). Surfaces that reach the array border stay open there.
@@ -108,31 +141,31 @@ def marching_cubes_fast(data: np.ndarray, iso: float, *, inside: str = "above"):
         raise InputFormatError(f"cannot extract a surface from {data.dtype} data; convert it to numbers first")
     if data.dtype == np.bool_:
         data = data.view(np.uint8)
-    elif not data.dtype.isnative:
-        # Big-endian NIfTI/NRRD payloads: one copy in the same type.
-        data = data.astype(data.dtype.newbyteorder("="))
-    if data.dtype not in _DTYPE_CODES:
-        # float16 / longdouble: the nearest type the kernels read.
-        data = data.astype(np.float32 if data.dtype.itemsize < 4 else np.float64)
-    if min(data.shape) < 2:
+    starts, sizes = _window(window, data.shape)
+    if pad is not None:
+        pad = _pad_scalar(pad, data.dtype)
+    if min(sizes) < (1 if pad is not None else 2):
         return _empty()
+    perm = tuple(int(a) for a in np.argsort([-s for s in data.strides], kind="stable"))
+    if data.dtype not in _DTYPE_CODES or not data.transpose(perm).flags.c_contiguous:
+        # One copy of the window only, in the array's own memory order, into
+        # the kernel type that holds every value exactly (see kernel_dtype).
+        data = data[tuple(slice(a, a + n) for a, n in zip(starts, sizes))]
+        if data.dtype not in _DTYPE_CODES:
+            lo, hi = (data.min(), data.max()) if data.dtype.kind in "iu" else (None, None)
+            if pad is not None and lo is not None:
+                lo, hi = min(lo, pad), max(hi, pad)
+            data = data.astype(kernel_dtype(data.dtype, lo, hi), order="K")
+        starts = (0, 0, 0)
     below = inside == "below"
     thr = _native_threshold(data.dtype, iso, below)
     if thr is None:  # every value is on the same side of iso
         return _empty()
+    pad_inside = pad is not None and (pad < iso if below else pad > iso)
 
     view, cols = _row_major_view(data)
-    # numba's fallback "workqueue" threading layer aborts the process when
-    # two threads enter parallel code at once (dask/threads callers):
-    # serialise unless a thread-safe layer (OpenMP, TBB) is in use.
-    lock = None if _threading_layer() in ("omp", "tbb") else _LOCK
-    if lock is not None:
-        lock.acquire()
-    try:
-        verts, faces, status = _run(view, thr, iso, below, cols)
-    finally:
-        if lock is not None:
-            lock.release()
+    geo = _geometry(view, [starts[c] for c in cols], [sizes[c] for c in cols], pad)
+    verts, faces, status = _run(view, thr, iso, below, cols, flip, _transform(affine, offset), geo, pad_inside)
     if status & 1:
         raise InputFormatError(
             "the volume has NaN or infinite values next to the surface; "
@@ -155,6 +188,78 @@ def warm_up() -> float:
     a[1, 1, 1] = 1
     marching_cubes_fast(a, 0.5)
     return time.perf_counter() - t0
+
+
+def _window(window, shape):
+    """Starts and sizes of ``window`` (slices with step 1) in ``shape``."""
+    if window is None:
+        return (0, 0, 0), tuple(int(n) for n in shape)
+    if len(window) != 3:
+        raise UsageError("window must be three slices")
+    starts, sizes = [], []
+    for sl, n in zip(window, shape):
+        a, b, step = sl.indices(int(n))
+        if step != 1:
+            raise UsageError("window slices must have step 1")
+        starts.append(a)
+        sizes.append(max(b - a, 0))
+    return tuple(starts), tuple(sizes)
+
+
+def _pad_scalar(pad, dtype: np.dtype) -> float:
+    """``pad`` as a float that the data's dtype holds exactly."""
+    value = float(pad)
+    if not math.isfinite(value):
+        raise UsageError(f"the pad value must be finite, got {pad}")
+    if dtype.kind in "iu":
+        info = np.iinfo(dtype)
+        if not value.is_integer() or not info.min <= value <= info.max:
+            raise UsageError(f"the pad value {pad} is not a {dtype} value")
+    elif dtype.kind == "f":
+        value = float(dtype.type(value))
+    return value
+
+
+def kernel_dtype(dtype, vmin=None, vmax=None) -> np.dtype:
+    """The dtype the kernels read ``dtype`` data as, holding every value exactly.
+
+    Parameters
+    ----------
+    dtype : dtype
+        The data's dtype (any integer, float or bool type).
+    vmin, vmax : scalar, optional
+        The data's value range, for integer types wider than int16: values
+        that fit are read as int16 (2 bytes a voxel), else as float32 while
+        |value| <= 2**24 (exact), else float64.
+
+    Returns
+    -------
+    numpy.dtype
+        One of uint8, int16, float32, float64, native byte order. Casting
+        to it changes no value and no comparison with an isovalue, so the
+        surface is the same as from the original array.
+    """
+    dtype = np.dtype(dtype)
+    if dtype == np.bool_:
+        return np.dtype(np.uint8)
+    native = dtype.newbyteorder("=")
+    if native in _DTYPE_CODES:
+        return native
+    if dtype.kind == "f":
+        return np.dtype(np.float32 if dtype.itemsize < 4 else np.float64)
+    if dtype.kind not in "iu":
+        raise InputFormatError(f"cannot extract a surface from {dtype} data; convert it to numbers first")
+    if dtype.itemsize == 1:  # int8
+        return np.dtype(np.int16)
+    if vmin is None or vmax is None:
+        info = np.iinfo(dtype)
+        vmin, vmax = info.min, info.max
+    vmin, vmax = int(vmin), int(vmax)
+    if -32768 <= vmin and vmax <= 32767:
+        return np.dtype(np.int16)
+    if -(1 << 24) <= vmin and vmax <= (1 << 24):
+        return np.dtype(np.float32)
+    return np.dtype(np.float64)
 
 
 def _native_threshold(dtype: np.dtype, iso: float, below: bool):
@@ -201,43 +306,112 @@ def _row_major_view(data: np.ndarray):
     return view, perm
 
 
-def _threading_layer() -> str:
+def _transform(affine, offset) -> np.ndarray:
+    """The (4, 4) ``xf`` the fill kernel maps vertices with (see ``_fill``)."""
+    xf = np.zeros((4, 4), np.float64)
+    if affine is None:
+        xf[:3, :3] = np.eye(3)
+    else:
+        a = np.asarray(affine, dtype=np.float64)
+        if a.shape != (4, 4) or not np.isfinite(a).all():
+            raise UsageError("affine must be a finite 4x4 matrix")
+        xf[:3] = a[:3]
+    off = np.asarray(offset, dtype=np.float64).reshape(3)
+    xf[3, :3] = off
+    return xf
+
+
+_CACHE_CHECKED = False
+
+
+def _log_if_cold() -> None:
+    """One INFO line when the kernels are about to be compiled, not loaded.
+
+    Reads the cache index of the last kernel (a few hundred bytes); an
+    absent or stale index means numba compiles everything now (~15 s).
+    Checked once per process.
+    """
+    global _CACHE_CHECKED
+    if _CACHE_CHECKED:
+        return
+    _CACHE_CHECKED = True
+    try:
+        cold = not _fill._cache._cache_file._load_index()
+    except Exception:  # noqa: BLE001 - numba internals moved: say nothing
+        return
+    if cold:
+        import logging
+
+        logging.getLogger("mcube").info("compiling the marching-cubes kernels once (cached afterwards)")
+
+
+def _run(a, thr, iso, below, cols, flip, xf, geo, pad_inside):
+    _log_if_cold()
+    # Handing a pass to the other thread can wait for a time slice on a busy
+    # machine: small crops (label loops) run on the calling thread alone.
+    nthreads = 1 if geo[3] * geo[4] * geo[5] < _PARALLEL_MIN_VOXELS else _n_threads()
+    return _passes(a, thr, iso, below, cols, nthreads, flip, xf, geo, pad_inside)
+
+
+_POOL = None
+_POOL_LOCK = threading.Lock()
+
+
+def _n_threads() -> int:
     import numba
 
-    try:
-        return numba.threading_layer()
-    except ValueError:  # no parallel region has run yet
-        return str(numba.config.THREADING_LAYER)
+    return max(1, int(numba.config.NUMBA_NUM_THREADS))
 
 
-def _run(a, thr, iso, below, cols):
-    import numba
+def _in_threads(kernel, chunks, *args, at: int):
+    """Run ``kernel`` once per chunk of slabs (inserted at argument ``at``).
 
-    # Handing a pass to the other thread costs ~0.01 ms on an idle machine
-    # but can wait for a time slice on a busy one: small crops (label loops)
-    # run on the calling thread alone.
-    saved = numba.get_num_threads()
-    if a.size < _PARALLEL_MIN_VOXELS:
-        numba.set_num_threads(1)
-    try:
-        return _passes(a, thr, iso, below, cols, numba.get_num_threads())
-    finally:
-        numba.set_num_threads(saved)
+    The kernels are ``nogil`` functions, so plain Python threads run them in
+    parallel. numba's ``parallel=True`` did the same, but compiling its loop
+    wrappers took a third of the first-use compilation, and its fallback
+    threading layer aborts the process when two threads (dask) enter
+    parallel code at once; a shared thread pool has neither problem.
+    """
+    if len(chunks) == 1:
+        kernel(*args[:at], chunks[0], *args[at:])
+        return
+    global _POOL
+    with _POOL_LOCK:
+        # A forked child inherits the pool object but not its threads: make
+        # a new one there (tasks would otherwise wait forever).
+        if _POOL is None or _POOL[0] != os.getpid():
+            from concurrent.futures import ThreadPoolExecutor
+
+            _POOL = (os.getpid(), ThreadPoolExecutor(max_workers=_n_threads(), thread_name_prefix="mcube-mc"))
+        pool = _POOL[1]
+    futures = [pool.submit(kernel, *args[:at], c, *args[at:]) for c in chunks[1:]]
+    kernel(*args[:at], chunks[0], *args[at:])  # the calling thread takes a share too
+    for f in futures:
+        f.result()
 
 
-def _passes(a, thr, iso, below, cols, nthreads):
-    n0, n1, n2 = a.shape
-    # numba splits a prange into one contiguous block per thread; deal the
-    # slabs round-robin so a surface crowded into one part of the volume
-    # still keeps every thread busy.
-    order = np.concatenate([np.arange(t, n0, nthreads) for t in range(nthreads)]).astype(np.int64)
+def _geometry(a, lo, size, pad):
+    """The ``geo`` tuple of the kernels (see ``_at``): window ``lo``/``size`` of
+    the view ``a`` (view axes), and one pad layer unless ``pad`` is None."""
+    b = 0 if pad is None else 1
+    return (int(lo[0]), int(lo[1]), int(lo[2]), int(size[0]), int(size[1]), int(size[2]), b,
+            int(a.shape[1]), int(a.shape[2]), 0.0 if pad is None else float(pad))  # fmt: skip
+
+
+def _passes(a, thr, iso, below, cols, nthreads, flip, xf, geo, pad_inside):
+    b = geo[6]
+    n0, n1, n2 = geo[3] + 2 * b, geo[4] + 2 * b, geo[5] + 2 * b
+    # Deal the slabs round-robin so a surface crowded into one part of the
+    # volume still keeps every thread busy.
+    chunks = [np.arange(t, n0, nthreads, dtype=np.int64) for t in range(min(nthreads, n0))]
     rows = (n0, n1)
     n_words = (n2 + 63) // 64
     bits = np.empty((n0, n1, n_words), np.uint64)
     n_r = np.empty(rows, np.int32)
     a8 = a.view(np.uint8)
     code = _DTYPE_CODES[a.dtype]
-    _scan(a8, code, n2, thr, below, order, bits, n_r)
+    pad_word = _ALL if pad_inside else _U0
+    _in_threads(_scan, chunks, a8, code, geo, thr, below, pad_word, bits, n_r, at=6)
     first = bits[..., 0] & np.uint64(1)
     if not n_r.any() and (first == first[0, 0]).all():
         return (*_empty(), 0)
@@ -248,7 +422,7 @@ def _passes(a, thr, iso, below, cols, nthreads):
     n_t = np.empty(rows, np.int32)
     n_c = np.empty(rows, np.int32)
     sgn = -1.0 if below else 1.0
-    _count(a8, code, n2, iso, sgn, order, bits, n_r, n_q, n_p, n_t, n_c, t)
+    _in_threads(_count, chunks, a8, code, geo, iso, sgn, bits, n_r, n_q, n_p, n_t, n_c, t, at=5)
 
     n_edge_v = n_r.astype(np.int64) + n_q + n_p
     voff = np.cumsum(n_edge_v, dtype=np.int64).reshape(rows) - n_edge_v
@@ -260,8 +434,9 @@ def _passes(a, thr, iso, below, cols, nthreads):
     verts = np.empty((n_verts, 3), np.float64)
     faces = np.empty((n_faces, 3), np.int64)
     status = np.zeros(n0, np.uint8)
-    _fill(a8, code, n2, iso, sgn, order, bits, n_r, n_q, n_t, voff, coff, toff, np.array(cols, np.int64), verts, faces,
-          status, t)  # fmt: skip
+    inv = np.argsort(np.array(cols, np.int64)).astype(np.int64)
+    _in_threads(_fill, chunks, a8, code, geo, iso, sgn, bits, n_r, n_q, n_t, voff, coff, toff, inv, xf, verts,
+                faces, status, t, bool(flip), at=5)  # fmt: skip
     return verts, faces, int(np.bitwise_or.reduce(status))
 
 
@@ -285,13 +460,11 @@ def _passes(a, thr, iso, below, cols, nthreads):
 
 #: Below this many voxels (~100^3) the passes run single-threaded (see ``_run``).
 _PARALLEL_MIN_VOXELS = 1 << 20
-#: Input dtypes read natively, by their code in the kernels.
-_DTYPE_CODES = {
-    np.dtype(t): i
-    for i, t in enumerate(
-        (np.uint8, np.int8, np.uint16, np.int16, np.uint32, np.int32, np.uint64, np.int64, np.float32, np.float64)
-    )
-}
+#: Input dtypes read natively, by their code in the kernels. Four on
+#: purpose: every branch is compiled into every kernel, and the ten dtypes of
+#: the first version took 33 s to compile and longer to load from the cache.
+#: Other dtypes are cast (exactly) to one of these, see :func:`kernel_dtype`.
+_DTYPE_CODES = {np.dtype(t): i for i, t in enumerate((np.uint8, np.int16, np.float32, np.float64))}
 #: Lewiner's tolerance for tied tests (numpy.spacing(1.0), as scikit-image).
 _EPS = float(np.spacing(1.0))
 #: Edge vertices are kept this fraction of an edge away from grid points
@@ -467,44 +640,67 @@ def _pack_slab(slab, thr, below, out, tmp):
         _pack_row(slab[q], thr, below, out[q], tmp)
 
 
-@njit(parallel=True, cache=True, nogil=True, error_model="numpy")
-def _scan(a8, code, n2, thr, below, order, bits, n_r):
+@njit(cache=True, nogil=True, error_model="numpy")
+def _shift_in_pad(row, n_bits, pad_word):
+    """Shift a packed row up by one point and put the pad state at both ends."""
+    for w in range(row.shape[0] - 1, -1, -1):
+        x = row[w] << _U1
+        if w > 0:
+            x |= row[w - 1] >> _U63
+        row[w] = x
+    row[0] |= pad_word & _U1
+    last = n_bits - 1
+    row[last >> 6] |= (pad_word & _U1) << np.uint64(last & 63)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _scan_slab(a8, code, geo, thr, below, pad_word, p, bits, n_r):
+    """One slab ``p`` of :func:`_scan`."""
+    n0, n1, n_words = bits.shape
+    o0, o1, o2, w0, w1, w2, b = geo[0], geo[1], geo[2], geo[3], geo[4], geo[5], geo[6]
+    n2 = w2 + 2 * b
+    tmp = np.empty(64, np.uint8)
+    if p < b or p >= b + w0:  # a pad slab
+        for q in range(n1):
+            for w in range(n_words):
+                bits[p, q, w] = pad_word & _valid(w, n2)
+            n_r[p, q] = 0
+        return
+    slab = a8[o0 + p - b]
+    out = bits[p, b:b + w1]
+    # One typed view per slab and dtype branch: views cost ~100 ns each.
+    if code == 0:
+        _pack_slab(slab[o1:o1 + w1, o2:o2 + w2], np.uint8(thr), below, out, tmp)
+    elif code == 1:
+        _pack_slab(slab.view(np.int16)[o1:o1 + w1, o2:o2 + w2], np.int16(thr), below, out, tmp)
+    elif code == 2:
+        _pack_slab(slab.view(np.float32)[o1:o1 + w1, o2:o2 + w2], np.float32(thr), below, out, tmp)
+    else:
+        _pack_slab(slab.view(np.float64)[o1:o1 + w1, o2:o2 + w2], thr, below, out, tmp)
+    if b:
+        for w in range(n_words):
+            bits[p, 0, w] = pad_word & _valid(w, n2)
+            bits[p, n1 - 1, w] = pad_word & _valid(w, n2)
+        for q in range(1, n1 - 1):
+            _shift_in_pad(bits[p, q], n2, pad_word)
+    for q in range(n1):
+        out = bits[p, q]
+        cnt = _U0
+        for w in range(n_words):
+            cnt += _popcount((out[w] ^ _next(out, w)) & _valid(w, n2 - 1))
+        n_r[p, q] = cnt
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _scan(a8, code, geo, thr, below, pad_word, order, bits, n_r):
     """Pass 1: bit-packed states of every row and its number of crossings along r.
 
-    ``thr`` is the native threshold (see ``_native_threshold``) as a float.
+    ``thr`` is the native threshold (see ``_native_threshold``) as a float;
+    ``geo`` the window and pad (see ``_at``); ``pad_word`` all ones when the
+    pad value is inside, else zero.
     """
-    n0, n1, n_words = bits.shape
-    for ii in prange(n0):
-        p = order[ii]
-        tmp = np.empty(64, np.uint8)
-        slab = a8[p]
-        # One typed view per slab and dtype branch: views cost ~100 ns each.
-        if code == 0:
-            _pack_slab(slab, np.uint8(thr), below, bits[p], tmp)
-        elif code == 1:
-            _pack_slab(slab.view(np.int8), np.int8(thr), below, bits[p], tmp)
-        elif code == 2:
-            _pack_slab(slab.view(np.uint16), np.uint16(thr), below, bits[p], tmp)
-        elif code == 3:
-            _pack_slab(slab.view(np.int16), np.int16(thr), below, bits[p], tmp)
-        elif code == 4:
-            _pack_slab(slab.view(np.uint32), np.uint32(thr), below, bits[p], tmp)
-        elif code == 5:
-            _pack_slab(slab.view(np.int32), np.int32(thr), below, bits[p], tmp)
-        elif code == 6:
-            _pack_slab(slab.view(np.uint64), np.uint64(thr), below, bits[p], tmp)
-        elif code == 7:
-            _pack_slab(slab.view(np.int64), np.int64(thr), below, bits[p], tmp)
-        elif code == 8:
-            _pack_slab(slab.view(np.float32), np.float32(thr), below, bits[p], tmp)
-        else:
-            _pack_slab(slab.view(np.float64), thr, below, bits[p], tmp)
-        for q in range(n1):
-            out = bits[p, q]
-            cnt = _U0
-            for w in range(n_words):
-                cnt += _popcount((out[w] ^ _next(out, w)) & _valid(w, n2 - 1))
-            n_r[p, q] = cnt
+    for ii in range(order.shape[0]):
+        _scan_slab(a8, code, geo, thr, below, pad_word, order[ii], bits, n_r)
 
 
 @intrinsic
@@ -531,44 +727,48 @@ def _read(a8, code, e):
     if code == 0:
         return np.float64(_load_as(a8, e, np.uint8))
     if code == 1:
-        return np.float64(_load_as(a8, e, np.int8))
-    if code == 2:
-        return np.float64(_load_as(a8, 2 * e, np.uint16))
-    if code == 3:
         return np.float64(_load_as(a8, 2 * e, np.int16))
-    if code == 4:
-        return np.float64(_load_as(a8, 4 * e, np.uint32))
-    if code == 5:
-        return np.float64(_load_as(a8, 4 * e, np.int32))
-    if code == 6:
-        return np.float64(_load_as(a8, 8 * e, np.uint64))
-    if code == 7:
-        return np.float64(_load_as(a8, 8 * e, np.int64))
-    if code == 8:
+    if code == 2:
         return np.float64(_load_as(a8, 4 * e, np.float32))
     return _load_as(a8, 8 * e, np.float64)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _val1(a8, code, n2, p, q, r, iso, sgn):
+def _at(a8, code, geo, p, q, r):
+    """The value at point (p, q, r) of the (virtually padded) grid, as float64.
+
+    ``geo = (o0, o1, o2, w0, w1, w2, b, N1, N2, pad)``: the grid is the
+    window ``[o0:o0+w0, o1:o1+w1, o2:o2+w2]`` of the (N0, N1, N2) array
+    behind ``a8``, surrounded by ``b`` (0 or 1) layers of the value ``pad``.
+    """
+    b = geo[6]
+    i = p - b
+    j = q - b
+    k = r - b
+    if i < 0 or j < 0 or k < 0 or i >= geo[3] or j >= geo[4] or k >= geo[5]:
+        return geo[9]
+    return _read(a8, code, ((geo[0] + i) * geo[7] + geo[1] + j) * geo[8] + geo[2] + k)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _val1(a8, code, geo, p, q, r, iso, sgn):
     """``sgn * (value - iso)`` at point r of row (p, q) (positive = inside)."""
-    return sgn * (_read(a8, code, (p * a8.shape[1] + q) * n2 + r) - iso)
+    return sgn * (_at(a8, code, geo, p, q, r) - iso)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _val2(a8, code, n2, p, q, r, iso, sgn):
+def _val2(a8, code, geo, p, q, r, iso, sgn):
     """``sgn * (value - iso)`` at points r and r + 1 of row (p, q)."""
-    e = (p * a8.shape[1] + q) * n2 + r
-    return sgn * (_read(a8, code, e) - iso), sgn * (_read(a8, code, e + 1) - iso)
+    return sgn * (_at(a8, code, geo, p, q, r) - iso), sgn * (_at(a8, code, geo, p, q, r + 1) - iso)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _cube_values(a8, code, n2, p, q, r, iso, sgn, vv):
+def _cube_values(a8, code, geo, p, q, r, iso, sgn, vv):
     """Corner values of the cube (p, q, r) in Lewiner's order."""
-    vv[0], vv[1] = _val2(a8, code, n2, p, q, r, iso, sgn)
-    vv[3], vv[2] = _val2(a8, code, n2, p, q + 1, r, iso, sgn)
-    vv[4], vv[5] = _val2(a8, code, n2, p + 1, q, r, iso, sgn)
-    vv[7], vv[6] = _val2(a8, code, n2, p + 1, q + 1, r, iso, sgn)
+    vv[0], vv[1] = _val2(a8, code, geo, p, q, r, iso, sgn)
+    vv[3], vv[2] = _val2(a8, code, geo, p, q + 1, r, iso, sgn)
+    vv[4], vv[5] = _val2(a8, code, geo, p + 1, q, r, iso, sgn)
+    vv[7], vv[6] = _val2(a8, code, geo, p + 1, q + 1, r, iso, sgn)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -746,57 +946,77 @@ def _count_crossings(s0, s1, n2):
     return np.int64(cnt)
 
 
-@njit(parallel=True, cache=True, nogil=True, error_model="numpy")
-def _count(a8, code, n2, iso, sgn, order, bits, n_r, n_q, n_p, n_t, n_c, tables):
-    """Pass 2: per row, crossings toward (p, q+1) and (p+1, q), and the
-    triangles and inner vertices of the cube row (p, q)."""
+@njit(cache=True, nogil=True, error_model="numpy")
+def _count_slab(a8, code, geo, iso, sgn, p, bits, n_r, n_q, n_p, n_t, n_c, tables):
+    """One slab ``p`` of :func:`_count`."""
     n0, n1, n_words = bits.shape
+    n2 = geo[5] + 2 * geo[6]  # points per row of the padded grid
     (needs, n_faces, faces, entry_base, kind, edge, s, tile_a, tile_b, tile_off, tile_n, tile_extra,
      tile_center, tile_split_off, tile_n_split, tris, splits, idxmap, cmap) = tables  # fmt: skip
-    for ii in prange(n0):
-        p = order[ii]
-        vv = np.empty(8)
-        vl = np.empty(8)
-        for q in range(n1):
-            n_q[p, q] = 0
-            n_p[p, q] = 0
-            n_t[p, q] = 0
-            n_c[p, q] = 0
-            if _row_idle(p, q, n0, n1, bits, n_r):
-                continue
-            s0 = bits[p, q]
-            if q + 1 < n1:
-                n_q[p, q] = _count_crossings(s0, bits[p, q + 1], n2)
-            if p + 1 < n0:
-                n_p[p, q] = _count_crossings(s0, bits[p + 1, q], n2)
-            if p + 1 == n0 or q + 1 == n1:
-                continue
-            s1 = bits[p, q + 1]
-            s2 = bits[p + 1, q]
-            s3 = bits[p + 1, q + 1]
-            nt = 0
-            nc = 0
-            for w in range(n_words):
-                cut = _cut_cubes(s0, s1, s2, s3, w, n2)
-                while cut:
-                    r = w * 64 + np.int64(_ctz(cut))
-                    cut &= cut - _U1
-                    lidx = idxmap[_cube_index(s0, s1, s2, s3, r)]
-                    if needs[lidx]:
-                        _cube_values(a8, code, n2, p, q, r, iso, sgn, vv)
-                        for n in range(8):
-                            vl[n] = vv[cmap[n]]
-                        tile = _resolve(lidx, vl, n_faces, faces, entry_base, kind, edge, s, tile_a, tile_b)
-                    else:
-                        tile = tile_a[entry_base[lidx]]
-                    nt += tile_n[tile]
-                    nc += tile_extra[tile]
-            n_t[p, q] = nt
-            n_c[p, q] = nc
+    vv = np.empty(8)
+    vl = np.empty(8)
+    for q in range(n1):
+        n_q[p, q] = 0
+        n_p[p, q] = 0
+        n_t[p, q] = 0
+        n_c[p, q] = 0
+        if _row_idle(p, q, n0, n1, bits, n_r):
+            continue
+        s0 = bits[p, q]
+        if q + 1 < n1:
+            n_q[p, q] = _count_crossings(s0, bits[p, q + 1], n2)
+        if p + 1 < n0:
+            n_p[p, q] = _count_crossings(s0, bits[p + 1, q], n2)
+        if p + 1 == n0 or q + 1 == n1:
+            continue
+        s1 = bits[p, q + 1]
+        s2 = bits[p + 1, q]
+        s3 = bits[p + 1, q + 1]
+        nt = 0
+        nc = 0
+        for w in range(n_words):
+            cut = _cut_cubes(s0, s1, s2, s3, w, n2)
+            while cut:
+                r = w * 64 + np.int64(_ctz(cut))
+                cut &= cut - _U1
+                lidx = idxmap[_cube_index(s0, s1, s2, s3, r)]
+                if needs[lidx]:
+                    _cube_values(a8, code, geo, p, q, r, iso, sgn, vv)
+                    for n in range(8):
+                        vl[n] = vv[cmap[n]]
+                    tile = _resolve(lidx, vl, n_faces, faces, entry_base, kind, edge, s, tile_a, tile_b)
+                else:
+                    tile = tile_a[entry_base[lidx]]
+                nt += tile_n[tile]
+                nc += tile_extra[tile]
+        n_t[p, q] = nt
+        n_c[p, q] = nc
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _edge_vertices(a8, code, n2, p, q, dp, dq, s0, s1, n_bits, iso, sgn, cols, verts, k):
+def _count(a8, code, geo, iso, sgn, order, bits, n_r, n_q, n_p, n_t, n_c, tables):
+    """Pass 2: per row, crossings toward (p, q+1) and (p+1, q), and the
+    triangles and inner vertices of the cube row (p, q)."""
+    for ii in range(order.shape[0]):
+        _count_slab(a8, code, geo, iso, sgn, order[ii], bits, n_r, n_q, n_p, n_t, n_c, tables)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _put(verts, k, inv, xf, u):
+    """Vertex ``k`` at view coordinates ``u``, mapped through ``xf`` (see ``_fill``).
+
+    Data index ``x[d] = u[inv[d]] + xf[3, d]``, then ``xf[:3, :3] @ x +
+    xf[:3, 3]``, summed in data-axis order like ``x @ A.T + t`` in NumPy.
+    """
+    x0 = u[inv[0]] + xf[3, 0]
+    x1 = u[inv[1]] + xf[3, 1]
+    x2 = u[inv[2]] + xf[3, 2]
+    for c in range(3):
+        verts[k, c] = xf[c, 0] * x0 + xf[c, 1] * x1 + xf[c, 2] * x2 + xf[c, 3]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _edge_vertices(a8, code, geo, p, q, dp, dq, s0, s1, n_bits, iso, sgn, inv, xf, u, verts, k):
     """Write the vertices on the crossing edges from row (p, q) to row (p+dp, q+dq)
     (along r when dp = dq = 0, then ``s1`` is ``s0``), from vertex ``k`` on.
 
@@ -810,137 +1030,156 @@ def _edge_vertices(a8, code, n2, p, q, dp, dq, s0, s1, n_bits, iso, sgn, cols, v
             r = w * 64 + np.int64(_ctz(d))
             d &= d - _U1
             if along:
-                v0, v1 = _val2(a8, code, n2, p, q, r, iso, sgn)
+                v0, v1 = _val2(a8, code, geo, p, q, r, iso, sgn)
             else:
-                v0 = _val1(a8, code, n2, p, q, r, iso, sgn)
-                v1 = _val1(a8, code, n2, p + dp, q + dq, r, iso, sgn)
+                v0 = _val1(a8, code, geo, p, q, r, iso, sgn)
+                v1 = _val1(a8, code, geo, p + dp, q + dq, r, iso, sgn)
             t = _edge_t(v0, v1)
             bad |= np.isnan(t)
-            verts[k, cols[0]] = p + dp * t
-            verts[k, cols[1]] = q + dq * t
-            verts[k, cols[2]] = r + (t if along else 0.0)
+            u[0] = p + dp * t
+            u[1] = q + dq * t
+            u[2] = r + (t if along else 0.0)
+            _put(verts, k, inv, xf, u)
             k += 1
     return k, bad
 
 
-@njit(parallel=True, cache=True, nogil=True, error_model="numpy")
-def _fill(a8, code, n2, iso, sgn, order, bits, n_r, n_q, n_t, voff, coff, toff, cols, verts, faces_out,
-          status, tables):  # fmt: skip
+@njit(cache=True, nogil=True, error_model="numpy")
+def _fill_slab(a8, code, geo, iso, sgn, p, bits, n_r, n_q, n_t, voff, coff, toff, inv, xf, verts, faces_out,
+          status, tables, flip):  # fmt: skip
+    """One slab ``p`` of :func:`_fill`."""
+    n0, n1, n_words = bits.shape
+    n2 = geo[5] + 2 * geo[6]  # points per row of the padded grid
+    (needs, n_faces, faces, entry_base, kind, edge, s, tile_a, tile_b, tile_off, tile_n, tile_extra,
+     tile_center, tile_split_off, tile_n_split, tris, splits, idxmap, cmap) = tables  # fmt: skip
+    # The tables are wound outward in Lewiner's (x, y, z) frame, which is
+    # the data's (axis 2, axis 1, axis 0): a mirror, so write them reversed
+    # (unless the caller's affine mirrors once more: ``flip``, written as
+    # the reversed triangle (t1, t2, t0) = reverse of (t0, t2, t1)).
+    j0 = 2 if flip else 0
+    j1 = 0 if flip else 2
+    j2 = 1
+    vv = np.empty(8)
+    vl = np.empty(8)
+    ids = np.empty(_MAX_LABELS, np.int64)
+    pos = np.empty((_MAX_LABELS, 3))
+    u = np.empty(3)
+    st = 0
+    for q in range(n1):
+        if _row_idle(p, q, n0, n1, bits, n_r):
+            continue
+        s0 = bits[p, q]
+        k = voff[p, q]
+        k, bad = _edge_vertices(a8, code, geo, p, q, 0, 0, s0, s0, n2 - 1, iso, sgn, inv, xf, u, verts, k)
+        st |= bad
+        if q + 1 < n1:
+            k, bad = _edge_vertices(a8, code, geo, p, q, 0, 1, s0, bits[p, q + 1], n2, iso, sgn, inv, xf, u,
+                                    verts, k)
+            st |= bad
+        if p + 1 < n0:
+            k, bad = _edge_vertices(a8, code, geo, p, q, 1, 0, s0, bits[p + 1, q], n2, iso, sgn, inv, xf, u,
+                                    verts, k)
+            st |= bad
+        if p + 1 == n0 or q + 1 == n1 or n_t[p, q] == 0:
+            continue
+        s1 = bits[p, q + 1]
+        s2 = bits[p + 1, q]
+        s3 = bits[p + 1, q + 1]
+        # Vertex numbers of the current cube's edges: each edge row's
+        # first vertex plus the crossings met so far on that row. Cubes
+        # with 8 equal corners are skipped: none of their edges is cut.
+        base_r0 = voff[p, q]
+        base_r1 = voff[p, q + 1]
+        base_r2 = voff[p + 1, q]
+        base_r3 = voff[p + 1, q + 1]
+        base_q0 = base_r0 + n_r[p, q]
+        base_q1 = base_r2 + n_r[p + 1, q]
+        base_p0 = base_q0 + n_q[p, q]
+        base_p1 = base_r1 + n_r[p, q + 1] + n_q[p, q + 1]
+        cr0 = cr1 = cr2 = cr3 = cq0 = cq1 = cp0 = cp1 = 0
+        cc = coff[p, q]
+        tk = toff[p, q]
+        for w in range(n_words):
+            cut = _cut_cubes(s0, s1, s2, s3, w, n2)
+            while cut:
+                r = w * 64 + np.int64(_ctz(cut))
+                cut &= cut - _U1
+                idx = _cube_index(s0, s1, s2, s3, r)
+                b0 = idx & 1
+                b1 = (idx >> 1) & 1
+                b2 = (idx >> 2) & 1
+                b3 = (idx >> 3) & 1
+                b4 = (idx >> 4) & 1
+                b5 = (idx >> 5) & 1
+                b6 = (idx >> 6) & 1
+                b7 = (idx >> 7) & 1
+                lidx = idxmap[idx]
+                loaded = False
+                if needs[lidx]:
+                    _cube_values(a8, code, geo, p, q, r, iso, sgn, vv)
+                    loaded = True
+                    for n in range(8):
+                        vl[n] = vv[cmap[n]]
+                    tile = _resolve(lidx, vl, n_faces, faces, entry_base, kind, edge, s, tile_a, tile_b)
+                else:
+                    tile = tile_a[entry_base[lidx]]
+                ids[0] = base_r0 + cr0
+                ids[1] = base_q0 + cq0 + (b0 ^ b3)
+                ids[2] = base_r1 + cr1
+                ids[3] = base_q0 + cq0
+                ids[4] = base_r2 + cr2
+                ids[5] = base_q1 + cq1 + (b4 ^ b7)
+                ids[6] = base_r3 + cr3
+                ids[7] = base_q1 + cq1
+                ids[8] = base_p0 + cp0
+                ids[9] = base_p0 + cp0 + (b0 ^ b4)
+                ids[10] = base_p1 + cp1 + (b3 ^ b7)
+                ids[11] = base_p1 + cp1
+                if tile_extra[tile] > 0:
+                    if not loaded:
+                        _cube_values(a8, code, geo, p, q, r, iso, sgn, vv)
+                    n_split = tile_n_split[tile]
+                    if _inner_vertices(idx, vv, tile_center[tile], tile_split_off[tile], n_split, splits, pos):
+                        st |= 1
+                    for j in range(12, 13 + n_split):
+                        if j == 12 and tile_center[tile] == 0:
+                            continue
+                        ids[j] = cc
+                        u[0] = p + pos[j, 0]
+                        u[1] = q + pos[j, 1]
+                        u[2] = r + pos[j, 2]
+                        _put(verts, cc, inv, xf, u)
+                        cc += 1
+                off = tile_off[tile]
+                for j in range(tile_n[tile]):
+                    faces_out[tk, j0] = ids[tris[off + j, 0]]
+                    faces_out[tk, j1] = ids[tris[off + j, 1]]
+                    faces_out[tk, j2] = ids[tris[off + j, 2]]
+                    tk += 1
+                cr0 += b0 ^ b1
+                cr1 += b3 ^ b2
+                cr2 += b4 ^ b5
+                cr3 += b7 ^ b6
+                cq0 += b0 ^ b3
+                cq1 += b4 ^ b7
+                cp0 += b0 ^ b4
+                cp1 += b3 ^ b7
+        if tk - toff[p, q] != n_t[p, q]:
+            st |= 2
+    status[p] = st
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _fill(a8, code, geo, iso, sgn, order, bits, n_r, n_q, n_t, voff, coff, toff, inv, xf, verts, faces_out,
+          status, tables, flip):  # fmt: skip
     """Pass 3: vertices and triangles at the offsets from the prefix sums.
 
     ``status[p]`` bit 0: a non-finite value next to the surface; bit 1: a
     row wrote a different number of triangles than pass 2 counted (a bug).
+    ``inv[d]`` is the view axis of data axis d; ``xf`` (4, 4) holds the
+    affine's rows 0-2 and, in row 3, an offset added to the data indices
+    first (identity and zeros: plain index coordinates, exactly).
     """
-    n0, n1, n_words = bits.shape
-    (needs, n_faces, faces, entry_base, kind, edge, s, tile_a, tile_b, tile_off, tile_n, tile_extra,
-     tile_center, tile_split_off, tile_n_split, tris, splits, idxmap, cmap) = tables  # fmt: skip
-    # The tables are wound outward in Lewiner's (x, y, z) frame, which is
-    # the data's (axis 2, axis 1, axis 0): a mirror, so write them reversed.
-    j1 = 2
-    j2 = 1
-    for ii in prange(n0):
-        p = order[ii]
-        vv = np.empty(8)
-        vl = np.empty(8)
-        ids = np.empty(_MAX_LABELS, np.int64)
-        pos = np.empty((_MAX_LABELS, 3))
-        st = 0
-        for q in range(n1):
-            if _row_idle(p, q, n0, n1, bits, n_r):
-                continue
-            s0 = bits[p, q]
-            k = voff[p, q]
-            k, bad = _edge_vertices(a8, code, n2, p, q, 0, 0, s0, s0, n2 - 1, iso, sgn, cols, verts, k)
-            st |= bad
-            if q + 1 < n1:
-                k, bad = _edge_vertices(a8, code, n2, p, q, 0, 1, s0, bits[p, q + 1], n2, iso, sgn, cols, verts, k)
-                st |= bad
-            if p + 1 < n0:
-                k, bad = _edge_vertices(a8, code, n2, p, q, 1, 0, s0, bits[p + 1, q], n2, iso, sgn, cols, verts, k)
-                st |= bad
-            if p + 1 == n0 or q + 1 == n1 or n_t[p, q] == 0:
-                continue
-            s1 = bits[p, q + 1]
-            s2 = bits[p + 1, q]
-            s3 = bits[p + 1, q + 1]
-            # Vertex numbers of the current cube's edges: each edge row's
-            # first vertex plus the crossings met so far on that row. Cubes
-            # with 8 equal corners are skipped: none of their edges is cut.
-            base_r0 = voff[p, q]
-            base_r1 = voff[p, q + 1]
-            base_r2 = voff[p + 1, q]
-            base_r3 = voff[p + 1, q + 1]
-            base_q0 = base_r0 + n_r[p, q]
-            base_q1 = base_r2 + n_r[p + 1, q]
-            base_p0 = base_q0 + n_q[p, q]
-            base_p1 = base_r1 + n_r[p, q + 1] + n_q[p, q + 1]
-            cr0 = cr1 = cr2 = cr3 = cq0 = cq1 = cp0 = cp1 = 0
-            cc = coff[p, q]
-            tk = toff[p, q]
-            for w in range(n_words):
-                cut = _cut_cubes(s0, s1, s2, s3, w, n2)
-                while cut:
-                    r = w * 64 + np.int64(_ctz(cut))
-                    cut &= cut - _U1
-                    idx = _cube_index(s0, s1, s2, s3, r)
-                    b0 = idx & 1
-                    b1 = (idx >> 1) & 1
-                    b2 = (idx >> 2) & 1
-                    b3 = (idx >> 3) & 1
-                    b4 = (idx >> 4) & 1
-                    b5 = (idx >> 5) & 1
-                    b6 = (idx >> 6) & 1
-                    b7 = (idx >> 7) & 1
-                    lidx = idxmap[idx]
-                    loaded = False
-                    if needs[lidx]:
-                        _cube_values(a8, code, n2, p, q, r, iso, sgn, vv)
-                        loaded = True
-                        for n in range(8):
-                            vl[n] = vv[cmap[n]]
-                        tile = _resolve(lidx, vl, n_faces, faces, entry_base, kind, edge, s, tile_a, tile_b)
-                    else:
-                        tile = tile_a[entry_base[lidx]]
-                    ids[0] = base_r0 + cr0
-                    ids[1] = base_q0 + cq0 + (b0 ^ b3)
-                    ids[2] = base_r1 + cr1
-                    ids[3] = base_q0 + cq0
-                    ids[4] = base_r2 + cr2
-                    ids[5] = base_q1 + cq1 + (b4 ^ b7)
-                    ids[6] = base_r3 + cr3
-                    ids[7] = base_q1 + cq1
-                    ids[8] = base_p0 + cp0
-                    ids[9] = base_p0 + cp0 + (b0 ^ b4)
-                    ids[10] = base_p1 + cp1 + (b3 ^ b7)
-                    ids[11] = base_p1 + cp1
-                    if tile_extra[tile] > 0:
-                        if not loaded:
-                            _cube_values(a8, code, n2, p, q, r, iso, sgn, vv)
-                        n_split = tile_n_split[tile]
-                        if _inner_vertices(idx, vv, tile_center[tile], tile_split_off[tile], n_split, splits, pos):
-                            st |= 1
-                        for j in range(12, 13 + n_split):
-                            if j == 12 and tile_center[tile] == 0:
-                                continue
-                            ids[j] = cc
-                            verts[cc, cols[0]] = p + pos[j, 0]
-                            verts[cc, cols[1]] = q + pos[j, 1]
-                            verts[cc, cols[2]] = r + pos[j, 2]
-                            cc += 1
-                    off = tile_off[tile]
-                    for j in range(tile_n[tile]):
-                        faces_out[tk, 0] = ids[tris[off + j, 0]]
-                        faces_out[tk, j1] = ids[tris[off + j, 1]]
-                        faces_out[tk, j2] = ids[tris[off + j, 2]]
-                        tk += 1
-                    cr0 += b0 ^ b1
-                    cr1 += b3 ^ b2
-                    cr2 += b4 ^ b5
-                    cr3 += b7 ^ b6
-                    cq0 += b0 ^ b3
-                    cq1 += b4 ^ b7
-                    cp0 += b0 ^ b4
-                    cp1 += b3 ^ b7
-            if tk - toff[p, q] != n_t[p, q]:
-                st |= 2
-        status[p] = st
+    for ii in range(order.shape[0]):
+        _fill_slab(a8, code, geo, iso, sgn, order[ii], bits, n_r, n_q, n_t, voff, coff, toff, inv, xf, verts,
+                   faces_out, status, tables, flip)

@@ -915,7 +915,49 @@ def _loop_tiling(c: int, saddles: dict[int, bool]) -> list[int]:
 
 @lru_cache(maxsize=1)
 def resolved_tables() -> ResolvedTables:
-    """Build (once, ~0.1 s) the flat tables the marching-cubes kernel reads."""
+    """The flat tables the marching-cubes kernel reads.
+
+    Building them takes 0.12-0.2 s of pure Python, paid on every start; so
+    they are kept in ``__pycache__`` next to this file (as numba keeps its
+    kernels), keyed by a hash of this file, and rebuilt when the file
+    changes, the cache is unreadable or the folder is not writable.
+    """
+    path = _cache_path()
+    if path is not None:
+        try:
+            with np.load(path) as z:
+                return ResolvedTables(**{k: z[k] for k in ResolvedTables._fields})
+        except (OSError, KeyError, ValueError):
+            pass  # absent or damaged: rebuild (and try to rewrite) below
+    tables = build_tables()
+    if path is not None:
+        try:
+            import io
+
+            from ..io.atomic import atomic_write_bytes
+
+            buf = io.BytesIO()
+            np.savez(buf, **tables._asdict())
+            atomic_write_bytes(path, buf.getvalue())
+        except Exception:  # noqa: BLE001 - a read-only install just rebuilds each time
+            pass
+    return tables
+
+
+def _cache_path():
+    import hashlib
+    from pathlib import Path
+
+    here = Path(__file__)
+    try:
+        digest = hashlib.sha1(here.read_bytes()).hexdigest()[:16]
+    except OSError:
+        return None
+    return here.parent / "__pycache__" / f"mc_tables.{digest}.npz"
+
+
+def build_tables() -> ResolvedTables:
+    """Build the flat tables from Lewiner's (~0.15 s; see :func:`resolved_tables`)."""
     names = [k for k, v in globals().items() if k.isupper() and isinstance(v, tuple) and len(v) == 2]
     t = {k: _decode(globals()[k]) for k in names}
     cases = t["CASES"]

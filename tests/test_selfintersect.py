@@ -1,0 +1,281 @@
+"""Fast topology and self-intersection kernels against independent references.
+
+The compiled passes behind ``check_mesh`` (one per-vertex topology pass, a
+union-find for components, a hash table for welding, subset queries of the
+self-intersection BVH) must give exactly what the straightforward sort- and
+graph-based formulations give, on meshes broken in every way they count.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+import phantoms as P
+from mcube.check import check_mesh, topology_counts
+from mcube.model import Mesh, Volume
+from mcube.selfintersect import (TriangleBVH, canonical_vertex_ids, count_self_intersections,
+                                 self_intersections)
+from mcube.stages.extract import extract_surface
+from mcube.topology import degenerate_faces, edge_stats, face_components
+
+CENTER = np.array([12.3, -31.7, 104.2])
+
+
+def sdf_sphere(radius, center=CENTER, spacing=1.0):
+    n = int(2 * radius / spacing) + 8
+    a = P.centered_affine((n, n, n), (spacing,) * 3, center + 0.37, np.eye(3))
+    sdf = P.sphere_sdf(P.world_grid((n, n, n), a), center, radius)
+    return extract_surface(Volume(sdf.astype(np.float32), a, kind="distance"))
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    return sdf_sphere(10.0)
+
+
+# ----------------------------------------------------------------------------
+# References: the sort- and graph-based formulations the kernels replaced
+# ----------------------------------------------------------------------------
+
+
+def ref_edge_counts(f, nv):
+    he = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    key = np.minimum(he[:, 0], he[:, 1]) * nv + np.maximum(he[:, 0], he[:, 1])
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+    counts = np.diff(np.r_[starts, ks.size])
+    fwd = np.add.reduceat((he[:, 0] < he[:, 1])[order].astype(int), starts)
+    return (starts.size, int((counts == 1).sum()), int((counts > 2).sum()),
+            int(((counts == 2) & (fwd != 1)).sum()))
+
+
+def ref_nonmanifold_vertices(f, nv):
+    """Per vertex, a Python union-find over its (non-degenerate) faces linked across edges."""
+    good = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
+    fans = {}
+    for t in np.flatnonzero(good):
+        for v in f[t]:
+            fans.setdefault(int(v), []).append(t)
+    bad = 0
+    for v, ts in fans.items():
+        parent = list(range(len(ts)))
+
+        def find(x):
+            while parent[x] != x:
+                x = parent[x]
+            return x
+        by_other = {}
+        for x, t in enumerate(ts):
+            for w in f[t]:
+                if w != v:
+                    by_other.setdefault(int(w), []).append(x)
+        for xs in by_other.values():
+            for y in xs[1:]:
+                parent[find(y)] = find(xs[0])
+        bad += len({find(x) for x in range(len(ts))}) > 1
+    return bad
+
+
+def ref_components(f, nv):
+    g = coo_matrix((np.ones(2 * len(f)), (np.r_[f[:, 0], f[:, 1]], np.r_[f[:, 1], f[:, 2]])), shape=(nv, nv))
+    _, vlab = connected_components(g, directed=False)
+    uniq, lab = np.unique(vlab[f[:, 0]], return_inverse=True)
+    return uniq.size, lab
+
+
+def broken(sphere, seed):
+    """A sphere with holes, flipped patches, duplicates (both windings), degenerate and glued faces."""
+    rng = np.random.default_rng(seed)
+    f = sphere.faces[rng.random(sphere.n_faces) > 0.15]
+    f = np.vstack([f, f[:30], f[40:50, ::-1], [[3, 3, 4], [5, 6, 5], [7, 7, 7], [7, 7, 7], [3, 4, 3]]])
+    f[100:140] = f[100:140, ::-1]
+    # A fin glued along an existing edge: three faces on one edge.
+    f = np.vstack([f, [[f[500, 0], f[500, 1], f[900, 2]]]])
+    return np.ascontiguousarray(f), sphere.n_vertices
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_topology_counts_match_references(sphere, seed):
+    f, nv = broken(sphere, seed)
+    c = topology_counts(f, nv)
+    n_e, n_b, n_nm, n_mis = ref_edge_counts(f, nv)
+    assert (c.n_edges, c.boundary_edges, c.nonmanifold_edges, c.misoriented_edges) == (n_e, n_b, n_nm, n_mis)
+    assert n_b > 100 and n_nm > 10 and n_mis > 10  # every kind is exercised
+    assert c.duplicate_faces == len(f) - np.unique(np.sort(f, axis=1), axis=0).shape[0] > 30
+    assert c.nonmanifold_vertices == ref_nonmanifold_vertices(f, nv) > 50
+    es = edge_stats(f, nv)
+    assert (es.n_edges, es.boundary_edges) == (n_e, n_b)
+    # open_face marks exactly the faces owning a boundary edge.
+    he = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    key = np.minimum(he[:, 0], he[:, 1]) * nv + np.maximum(he[:, 0], he[:, 1])
+    u, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+    want = np.zeros(len(f), bool)
+    want[np.tile(np.arange(len(f)), 3)[cnt[inv] == 1]] = True
+    assert np.array_equal(c.open_face, want)
+
+
+def test_big_fan_takes_the_sorting_path():
+    # A cone with 200 faces at its apex (beyond the insertion-sort size), and a bow tie there.
+    n = 200
+    ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    rim = np.c_[np.cos(ang), np.sin(ang), np.zeros(n)]
+    v = np.vstack([[0, 0, 1.0], rim, [0, 0, -1.0]])
+    i = np.arange(n)
+    f = np.vstack([np.c_[np.zeros(n, int), 1 + i, 1 + (i + 1) % n], np.c_[np.full(n, n + 1), 1 + (i + 1) % n, 1 + i]])
+    c = topology_counts(f, len(v))
+    assert (c.boundary_edges, c.nonmanifold_edges, c.misoriented_edges, c.nonmanifold_vertices) == (0, 0, 0, 0)
+    assert c.n_edges == 3 * n
+    # A second cone sharing only the apex: one non-manifold vertex, still closed.
+    v2 = np.vstack([v, v[1:] + [0, 0, 2.0]])
+    f2 = f.copy() + n + 1
+    f2[f2 == n + 1] = 0  # the first cone's apex is the second's tip (index n+1 shifted)
+    c2 = topology_counts(np.vstack([f, f2]), len(v2))
+    assert c2.nonmanifold_vertices == ref_nonmanifold_vertices(np.vstack([f, f2]), len(v2)) == 1
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_face_components_match_scipy_labels(sphere, seed):
+    f, nv = broken(sphere, seed)
+    # Add separate shells, numbered out of order.
+    other = sdf_sphere(4.0, center=CENTER + 40)
+    f = np.vstack([other.faces + nv, f])
+    nv += other.n_vertices
+    n, lab = face_components(f, nv)
+    n_ref, lab_ref = ref_components(f, nv)
+    assert n == n_ref >= 2 and np.array_equal(lab, lab_ref)
+
+
+def test_canonical_ids_match_a_lexsort_reference():
+    rng = np.random.default_rng(5)
+    base = rng.integers(-4, 5, size=(3000, 3)) * 0.5  # 729 distinct rows: many exact repeats
+    base[:20] = 0.0
+    base[20:30] = -0.0
+    base[30:35] = np.nan
+    got = canonical_vertex_ids(base)
+    key = np.where(np.isnan(base), 0.0, base) + 0.0
+    ref = np.empty(len(base), int)
+    first = {}
+    for i, row in enumerate(map(tuple, key)):
+        ref[i] = i if np.isnan(base[i]).any() else first.setdefault(row, i)
+    assert np.array_equal(got, ref)
+    assert (got != np.arange(len(base))).sum() > 2000
+
+
+def test_degenerate_faces_subset_equals_full(sphere):
+    v = sphere.vertices.copy()
+    f = sphere.faces
+    a, b, c = f[100]
+    v[c] = 0.5 * (v[a] + v[b])
+    full = degenerate_faces(v, f)
+    assert full.sum() == 1
+    idx = np.r_[np.arange(0, 300, 7), 100]
+    sub = degenerate_faces(v, f, among=idx)
+    want = np.zeros_like(full)
+    want[idx] = full[idx]
+    assert np.array_equal(sub, want) and sub[100]
+    mask = np.zeros(len(f), bool)
+    mask[idx] = True
+    assert np.array_equal(degenerate_faces(v, f, among=mask), want)
+
+
+# ----------------------------------------------------------------------------
+# Subset queries of the self-intersection test
+# ----------------------------------------------------------------------------
+
+
+def dented_sphere(sphere):
+    """Push a cap of the sphere through the centre and out past the far wall."""
+    v = sphere.vertices.copy()
+    d = v - CENTER
+    cap = d[:, 0] > 7.0  # the +x cap, about 3 mm deep
+    v[cap, 0] -= 2 * 10.0 + 1.5
+    return Mesh(v, sphere.faces), cap
+
+
+def two_spheres():
+    a = sdf_sphere(10.0)
+    b = sdf_sphere(8.0, center=CENTER + [11.0, 0.4, -0.3])
+    return Mesh(np.vstack([a.vertices, b.vertices]), np.vstack([a.faces, b.faces + a.n_vertices])), a.n_faces
+
+
+def rows_with(pairs, faces_set):
+    keep = np.isin(pairs, faces_set).any(axis=1)
+    return pairs[keep]
+
+
+def test_subset_pairs_equal_full_pairs_on_a_dent(sphere):
+    mesh, cap = dented_sphere(sphere)
+    full = self_intersections(mesh.vertices, mesh.faces)
+    assert len(full) > 20
+    # The crossings are between the pushed cap and the rest.
+    cap_face = cap[mesh.faces].any(axis=1)
+    assert np.all(cap_face[full].any(axis=1))
+    bvh = TriangleBVH(mesh.vertices, mesh.faces)
+    rng = np.random.default_rng(2)
+    subsets = [np.flatnonzero(cap_face), cap_face, np.flatnonzero(~cap_face)[::3],
+               rng.choice(mesh.n_faces, 200, replace=False), np.unique(full[:, 1])[:5], np.array([], int)]
+    for s in subsets:
+        idx = np.flatnonzero(s) if s.dtype == bool else s
+        got = self_intersections(mesh.vertices, mesh.faces, among=s, bvh=bvh)
+        assert np.array_equal(got, rows_with(full, idx)), len(idx)
+        assert count_self_intersections(mesh.vertices, mesh.faces, among=s, bvh=bvh) == len(got)
+    # The whole mesh as a subset is the full result.
+    assert np.array_equal(self_intersections(mesh.vertices, mesh.faces, among=np.arange(mesh.n_faces)), full)
+
+
+def test_subset_pairs_equal_full_pairs_on_overlapping_spheres():
+    mesh, n_a = two_spheres()
+    full = self_intersections(mesh.vertices, mesh.faces)
+    assert len(full) > 50 and np.all((full[:, 0] < n_a) & (full[:, 1] >= n_a))
+    cen = mesh.vertices[mesh.faces].mean(axis=1)
+    for s in [np.arange(n_a), np.arange(n_a, mesh.n_faces), np.flatnonzero(cen[:, 2] > CENTER[2])]:
+        got = self_intersections(mesh.vertices, mesh.faces, among=s)
+        assert np.array_equal(got, rows_with(full, s))
+    # Unwelded soup: subsets see adjacent faces through welded positions too.
+    v = mesh.vertices[mesh.faces].reshape(-1, 3)
+    f = np.arange(len(v)).reshape(-1, 3)
+    assert np.array_equal(self_intersections(v, f, among=np.arange(0, n_a, 2)), rows_with(full, np.arange(0, n_a, 2)))
+
+
+def test_subset_argument_is_validated(sphere):
+    with pytest.raises(ValueError, match="among"):
+        self_intersections(sphere.vertices, sphere.faces, among=np.array([sphere.n_faces]))
+    with pytest.raises(ValueError, match="among"):
+        self_intersections(sphere.vertices, sphere.faces, among=np.ones(3, bool))
+
+
+def test_bvh_boxes_contain_their_children(sphere):
+    b = TriangleBVH(sphere.vertices, sphere.faces)
+    p = 1 << b.log2_leaves
+    nb = b.node_box
+    kids = np.arange(1, p)
+    for c in (2 * kids, 2 * kids + 1):
+        real = np.isfinite(nb[c, 0])
+        assert np.all(nb[kids[real], :3] <= nb[c[real], :3]) and np.all(nb[kids[real], 3:] >= nb[c[real], 3:])
+    # Every triangle box lies in its leaf box; the order is a permutation.
+    leaf = p + np.arange(sphere.n_faces) // 4
+    assert np.all(nb[leaf, :3] <= b.tri_box[:, :3]) and np.all(nb[leaf, 3:] >= b.tri_box[:, 3:])
+    assert np.array_equal(np.sort(b.order), np.arange(sphere.n_faces))
+    assert np.array_equal(b.faces, sphere.faces[b.order])
+
+
+def test_check_counts_on_a_dent_and_cavities(sphere):
+    mesh, _ = dented_sphere(sphere)
+    res = check_mesh(mesh)
+    assert res.self_intersections == len(self_intersections(mesh.vertices, mesh.faces))
+    assert res.boundary_edges == 0 and res.nonmanifold_edges == 0
+    # Nested cavities: a sphere holding an inward shell holding an outward one.
+    outer, mid, inner = sdf_sphere(14.0), sdf_sphere(9.0), sdf_sphere(4.0)
+    v = np.vstack([outer.vertices, mid.vertices, inner.vertices])
+    f = np.vstack([outer.faces, mid.faces[:, ::-1] + outer.n_vertices,
+                   inner.faces + outer.n_vertices + mid.n_vertices])
+    res = check_mesh(Mesh(v, f))
+    assert res.print_ready, res.problems
+    assert (res.shells, res.cavities, res.inverted_shells) == (3, 1, 0)
+    want = 4 / 3 * math.pi * (14.0 ** 3 - 9.0 ** 3 + 4.0 ** 3)
+    assert res.volume_mm3 == pytest.approx(want, rel=0.01)
