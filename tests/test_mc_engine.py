@@ -613,12 +613,13 @@ def test_cold_cache_is_announced_once(monkeypatch, caplog):
 
     a = (_field("C", np.float32, shape=(8, 8, 8)) > 0).astype(np.uint8)
     monkeypatch.setattr(mc_engine, "_CACHE_CHECKED", False)
+    monkeypatch.setattr(mc_engine, "_interactive", lambda: True)  # said on a terminal (debug-level otherwise)
     monkeypatch.setattr(mc_engine._fill._cache._cache_file, "_load_index", lambda: {})
     with caplog.at_level(logging.INFO, logger="mcube"):
         marching_cubes_fast(a, 0.5)
         marching_cubes_fast(a, 0.5)
     assert [r.getMessage() for r in caplog.records].count(
-        "compiling the marching-cubes kernels once (cached afterwards)") == 1
+        "compiling mcube's kernels once (a minute or more on a first run; cached afterwards)") == 1
     # A warm cache (the real index) says nothing.
     monkeypatch.setattr(mc_engine, "_CACHE_CHECKED", False)
     monkeypatch.undo()

@@ -324,6 +324,15 @@ def _transform(affine, offset) -> np.ndarray:
 _CACHE_CHECKED = False
 
 
+def _interactive() -> bool:
+    import sys
+
+    try:
+        return sys.stderr.isatty()
+    except (AttributeError, ValueError):
+        return False
+
+
 def _log_if_cold() -> None:
     """One INFO line when the kernels are about to be compiled, not loaded.
 
@@ -342,7 +351,10 @@ def _log_if_cold() -> None:
     if cold:
         import logging
 
-        logging.getLogger("mcube").info("compiling the marching-cubes kernels once (cached afterwards)")
+        # On a terminal only: scripts and tests expect one line on stderr per error.
+        level = logging.INFO if _interactive() else logging.DEBUG
+        logging.getLogger("mcube").log(
+            level, "compiling mcube's kernels once (a minute or more on a first run; cached afterwards)")
 
 
 def _run(a, thr, iso, below, cols, flip, xf, geo, pad_inside):
