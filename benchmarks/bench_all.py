@@ -54,13 +54,31 @@ def target(name: str, measured: str, goal: str, ok: bool | None) -> None:
 
 
 def run_child(cmd: list[str]) -> tuple[float, float, int, str]:
-    """(wall seconds, peak RSS MB of the child alone, exit code, stderr tail)."""
+    """(wall seconds, peak RSS MB of the child alone, exit code, stderr tail).
+
+    The peak comes from GNU time when it is there: a child forked from this
+    (large) process would report this process's RSS at fork time as its own
+    ru_maxrss, whatever it allocates after exec.
+    """
+    gnu_time = shutil.which("time") or ("/usr/bin/time" if os.path.exists("/usr/bin/time") else None)
+    peak_file = None
+    if gnu_time:
+        fd, peak_file = tempfile.mkstemp(suffix=".rss")
+        os.close(fd)
+        cmd = [gnu_time, "-f", "%M", "-o", peak_file, *cmd]
     t0 = time.perf_counter()
     p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     err = p.stderr.read()
     _, status, ru = os.wait4(p.pid, 0)
     wall = time.perf_counter() - t0
-    return wall, ru.ru_maxrss / 1024.0, os.waitstatus_to_exitcode(status), err.strip()[-300:]
+    peak = ru.ru_maxrss / 1024.0
+    if peak_file:
+        with open(peak_file) as fh:
+            lines = [ln for ln in fh.read().split() if ln.isdigit()]
+        os.unlink(peak_file)
+        if lines:
+            peak = int(lines[-1]) / 1024.0
+    return wall, peak, os.waitstatus_to_exitcode(status), err.strip()[-300:]
 
 
 def mesh_state(path: Path) -> str:

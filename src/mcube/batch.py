@@ -210,6 +210,18 @@ def _worker_init(threads: int) -> None:
         threading.Thread(target=_exit_with_parent, args=(parent.sentinel,), daemon=True).start()
     for var in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = str(threads)
+    # numba was imported by the forkserver with the machine's thread count and
+    # re-reads the environment only when it next compiles: a worker that had
+    # already started its threads then failed with "Cannot set
+    # NUMBA_NUM_THREADS to a different value once the threads have been
+    # launched" on its first new kernel specialisation. Re-read it now, before
+    # any thread exists.
+    try:
+        from numba.core import config as numba_config
+
+        numba_config.reload_config()
+    except Exception:  # noqa: BLE001 - numba absent or internals moved
+        pass
 
 
 def _exit_with_parent(sentinel) -> None:

@@ -375,6 +375,10 @@ def _n_threads() -> int:
     return max(1, int(numba.config.NUMBA_NUM_THREADS))
 
 
+_READY: set = set()
+_FIRST_CALL_LOCK = threading.Lock()
+
+
 def _in_threads(kernel, chunks, *args, at: int):
     """Run ``kernel`` once per chunk of slabs (inserted at argument ``at``).
 
@@ -384,6 +388,19 @@ def _in_threads(kernel, chunks, *args, at: int):
     threading layer aborts the process when two threads (dask) enter
     parallel code at once; a shared thread pool has neither problem.
     """
+    # The first call of a kernel (per process and argument types) loads or
+    # compiles it; numba's dispatcher is not safe against two threads doing
+    # that at once (seen: a RuntimeError in a batch worker on a fresh
+    # install), so that call runs alone, under a lock.
+    key = (kernel, tuple(getattr(x, "dtype", type(x)) for x in args))
+    if key not in _READY:
+        with _FIRST_CALL_LOCK:
+            if key not in _READY:
+                kernel(*args[:at], chunks[0], *args[at:])
+                _READY.add(key)
+                chunks = chunks[1:]
+    if not chunks:
+        return
     if len(chunks) == 1:
         kernel(*args[:at], chunks[0], *args[at:])
         return
