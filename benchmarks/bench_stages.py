@@ -101,19 +101,27 @@ def bench_taubin(m: Mesh, iters: int, repeat: int, use_vtk: bool):
     return s
 
 
-def _vtk_sinc(m, iters, repeat):
+def _polydata(m):
+    """The mesh as a vtkPolyData (copies; VTK keeps its own arrays)."""
     import vtk
     from vtk.util import numpy_support as ns
 
+    pts = vtk.vtkPoints()
+    pts.SetData(ns.numpy_to_vtk(m.vertices, deep=True))
+    cells = vtk.vtkCellArray()
+    conn = np.hstack([np.full((m.n_faces, 1), 3), m.faces]).astype(np.int64).ravel()
+    cells.SetCells(m.n_faces, ns.numpy_to_vtkIdTypeArray(conn, deep=True))
+    pd = vtk.vtkPolyData()
+    pd.SetPoints(pts)
+    pd.SetPolys(cells)
+    return pd
+
+
+def _vtk_sinc(m, iters, repeat):
+    import vtk
+
     def run():
-        pts = vtk.vtkPoints()
-        pts.SetData(ns.numpy_to_vtk(m.vertices, deep=True))
-        cells = vtk.vtkCellArray()
-        conn = np.hstack([np.full((m.n_faces, 1), 3), m.faces]).astype(np.int64).ravel()
-        cells.SetCells(m.n_faces, ns.numpy_to_vtkIdTypeArray(conn, deep=True))
-        pd = vtk.vtkPolyData()
-        pd.SetPoints(pts)
-        pd.SetPolys(cells)
+        pd = _polydata(m)
         f = vtk.vtkWindowedSincPolyDataFilter()
         f.SetInputData(pd)
         f.SetNumberOfIterations(iters)
@@ -160,14 +168,7 @@ def _vtk_quadric(m, reduction):
     import vtk
     from vtk.util import numpy_support as ns
 
-    pts = vtk.vtkPoints()
-    pts.SetData(ns.numpy_to_vtk(m.vertices, deep=True))
-    cells = vtk.vtkCellArray()
-    conn = np.hstack([np.full((m.n_faces, 1), 3), m.faces]).astype(np.int64).ravel()
-    cells.SetCells(m.n_faces, ns.numpy_to_vtkIdTypeArray(conn, deep=True))
-    pd = vtk.vtkPolyData()
-    pd.SetPoints(pts)
-    pd.SetPolys(cells)
+    pd = _polydata(m)
     q = vtk.vtkQuadricDecimation()
     q.SetInputData(pd)
     q.SetTargetReduction(reduction)

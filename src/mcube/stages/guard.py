@@ -56,6 +56,7 @@ def bad_faces(mesh: Mesh, chk, source: Mesh, vertex_map: np.ndarray | None) -> n
     or shrank below a quarter of it (a speck about to turn inside out).
     """
     from ..topology import face_components
+    from .clean import component_volumes
 
     f = mesh.faces
     located = getattr(chk, "bad_faces", None)  # degenerate and crossing faces (check_mesh(locate=True))
@@ -73,19 +74,12 @@ def bad_faces(mesh: Mesh, chk, source: Mesh, vertex_map: np.ndarray | None) -> n
             rep[vertex_map[ok]] = np.nonzero(ok)[0]
         first = rep[f[:, 0]]
         shell = np.where(first >= 0, vlab[first], n)  # n: no input vertex maps here (not attributable)
-        vb = _shell_volumes(source.vertices, source.faces, flab, n + 1)
-        va = _shell_volumes(mesh.vertices, f, shell, n + 1)
+        vb = component_volumes(source.vertices, source.faces, flab, n + 1)
+        va = component_volumes(mesh.vertices, f, shell, n + 1)
         flipped = (np.sign(va) != np.sign(vb)) | (np.abs(va) < 0.25 * np.abs(vb))
         flipped[n] = False
         bad |= flipped[shell]
     return bad
-
-
-def _shell_volumes(vertices, faces, shell, n):
-    c = vertices.mean(axis=0)
-    v = vertices - c
-    six = np.einsum("ij,ij->i", v[faces[:, 0]], np.cross(v[faces[:, 1]], v[faces[:, 2]]))
-    return np.bincount(shell, weights=six, minlength=n) / 6.0
 
 
 def _grow(region: np.ndarray, faces: np.ndarray, rings: int) -> np.ndarray:
