@@ -148,3 +148,27 @@ def test_sdf_from_npy(tmp_path):
     assert rep["volume_mm3"] == pytest.approx(4 / 3 * math.pi * 16**3, rel=0.005)
     lo, hi = np.array(rep["bbox_mm"])
     assert np.allclose((lo + hi) / 2, [0, 0, 2], atol=0.2)
+
+
+def test_extract_of_a_plain_ct_series_imports_neither_pydicom_nor_scipy_linalg(tmp_path):
+    """The lean paths stay lean: an uncompressed CT series is read without
+    pydicom (0.12 s to import) and numba starts without probing BLAS through
+    scipy.linalg (0.2 s); a regression in either shows up here, not as a
+    slower benchmark nobody reruns."""
+    import dicom_factory as fac
+
+    data = np.zeros((24, 24, 12), np.int16)
+    data[6:18, 6:18, 3:9] = 1500  # stored values; rescale -1024 puts them at 476 HU
+    fac.write_series(tmp_path / "ct", data, np.diag([0.8, 0.8, 2.0, 1.0]))
+    code = (
+        "import sys\n"
+        "from mcube.job import run_extract\n"
+        "from mcube.options import ExtractOptions\n"
+        f"rep = run_extract({str(tmp_path / 'ct')!r}, {str(tmp_path / 'out')!r} + '/', ExtractOptions(iso=300))\n"
+        "assert rep['print_ready'] and rep['faces'] > 0, rep\n"
+        "print(sorted(m for m in ('pydicom', 'scipy.linalg') if m in sys.modules))\n"
+    )
+    env = dict(os.environ, PYTHONPATH=str(REPO / "src") + os.pathsep + str(REPO / "tests"))
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip().splitlines()[-1] == "[]"

@@ -243,3 +243,19 @@ def test_one_huge_triangle_does_not_blow_up_the_grid():
     rng = np.random.default_rng(4)
     pts = CENTER + rng.normal(scale=25.0, size=(200, 3))
     np.testing.assert_allclose(grid.distances(pts), brute_force_distance(pts, v, f), rtol=1e-12, atol=1e-12)
+
+
+def test_prepared_reference_gives_the_same_figures():
+    """The pipeline prepares the reference in a background thread: same numbers, bit for bit."""
+    from mcube.stages.deviation import PreparedSurface, prepare_in_background
+
+    shape = (30, 30, 30)
+    aff = P.centered_affine(shape, (1.0, 0.9, 1.3), (0.0, 0.0, 0.0))
+    sdf = P.sphere_sdf(P.world_grid(shape, aff), (0.0, 0.0, 0.0), 10.0).astype(np.float32)
+    b = extract_surface(Volume(sdf, aff, kind="distance"), 0.0, inside="below")
+    a = b.copy_with(vertices=b.vertices * 1.02)  # every point 2 % of its radius out
+    plain = deviation_details(a, b)
+    ahead = deviation_details(a, b, prepared_b=PreparedSurface(b))
+    threaded = deviation_details(a, b, prepared_b=prepare_in_background(b).result())
+    assert plain == ahead == threaded
+    assert plain.max_mm == pytest.approx(0.2, rel=0.15)

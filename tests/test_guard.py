@@ -56,8 +56,9 @@ def test_undamaged_result_is_checked_once(sphere, monkeypatch):
     assert rec["smooth"]["vertices_restored"] == 0 and rec["decimate"]["faces"] == g.mesh.n_faces
 
 
-def test_decimation_damage_is_frozen_and_redone(sphere, monkeypatch):
-    """A decimator that breaks the surface unless the damaged region is frozen."""
+def test_decimation_damage_is_undone_in_place(sphere, monkeypatch):
+    """A decimator that pushes one output vertex through the far wall: the
+    collapses around it are undone without a second decimation."""
     import mcube.stages.decimate as dec
 
     real = dec.decimate
@@ -66,17 +67,69 @@ def test_decimation_damage_is_frozen_and_redone(sphere, monkeypatch):
     def flaky(mesh, frozen=None, **kw):
         res = real(mesh, frozen=frozen, **kw)
         seen.append(None if frozen is None else int(frozen.sum()))
-        if frozen is None:  # the first attempt pushes one output vertex through the wall
-            v = res.mesh.vertices.copy()
-            v[int(np.argmax(v[:, 2]))] = (0.0, 0.0, -25.0)
-            res.mesh = res.mesh.copy_with(vertices=v)
+        v = res.mesh.vertices.copy()
+        v[int(np.argmax(v[:, 2]))] = (0.0, 0.0, -25.0)
+        res.mesh = res.mesh.copy_with(vertices=v)
         return res
 
     monkeypatch.setattr(dec, "decimate", flaky)
     g = guard.smooth_and_decimate(sphere, smooth_iterations=0, decimation={"reduction": 0.5})
-    assert g.check.print_ready and g.rounds == 1
-    assert seen[0] is None and 0 < seen[1] < 0.05 * sphere.n_vertices
-    assert g.mesh.n_faces < 0.55 * sphere.n_faces
+    assert g.check.print_ready and check_mesh(g.mesh).print_ready and g.rounds >= 1
+    assert seen == [None]  # one decimation, repaired by splicing
+    # only a patch came back undecimated: the reduction stays within 1 % of the target
+    assert g.mesh.n_faces <= 0.5 * sphere.n_faces * 1.01 + 2
+    assert g.mesh.vertices[:, 2].min() > -16.0  # nothing left beyond the south pole
+
+
+def test_splice_undoes_collapses_exactly():
+    """Splicing every vertex back gives the input; splicing none gives the output."""
+    shape = (24, 24, 24)
+    aff = centered_affine(shape, (1.0, 1.2, 0.9), (0.0, 0.0, 0.0))
+    sdf = sphere_sdf(world_grid(shape, aff), (0.0, 0.0, 0.0), 8.0).astype(np.float32)
+    src = extract_surface(Volume(sdf, aff, kind="distance"), 0.0, inside="below")
+    from mcube.stages.decimate import decimate
+
+    res = decimate(src, reduction=0.6)
+    out, vmap = res.mesh, res.vertex_map
+    none = guard.splice(src, out, vmap, np.zeros(src.n_vertices, bool))
+    assert np.array_equal(none.mesh.faces, out.faces) and not none.changed.any()
+    every = guard.splice(src, out, vmap, np.ones(src.n_vertices, bool))
+    assert every.mesh.n_faces == src.n_faces and every.split.all()
+    # the same faces as the input, up to the vertex numbering
+    assert np.array_equal(np.sort(every.mesh.vertices[every.mesh.faces].reshape(-1, 9), axis=0),
+                          np.sort(src.vertices[src.faces].reshape(-1, 9), axis=0))
+    # a patch: the rest of the output is untouched, the result is closed and manifold
+    region = np.zeros(src.n_vertices, bool)
+    region[np.argsort(src.vertices[:, 0])[:40]] = True
+    part = guard.splice(src, out, vmap, region)
+    chk = check_mesh(part.mesh)
+    assert chk.print_ready, chk.problems
+    kept = part.kept_faces >= 0
+    assert np.array_equal(part.mesh.vertices[part.mesh.faces[part.kept_faces[kept]]],
+                          out.vertices[out.faces[kept]])
+    assert out.n_faces < part.mesh.n_faces < src.n_faces
+    # the vertex map still sends every input vertex to the output vertex that holds it
+    assert np.allclose(part.mesh.vertices[part.vertex_map[part.split]], src.vertices[part.split])
+
+
+def test_incremental_check_matches_full(sphere):
+    """The check after a splice (only new faces searched) equals a full check."""
+    from mcube.stages.decimate import decimate
+
+    res = decimate(sphere, reduction=0.5)
+    v = res.mesh.vertices.copy()
+    v[int(np.argmax(v[:, 2]))] = (0.0, 0.0, -25.0)
+    broken = res.mesh.copy_with(vertices=v)
+    first = check_mesh(broken, locate=True)
+    assert first.self_intersections > 0
+    region = np.zeros(sphere.n_vertices, bool)
+    region[np.argsort(sphere.vertices[:, 0])[:30]] = True  # far from the damage: it must stay found
+    sp = guard.splice(sphere, broken, res.vertex_map, region)
+    inc = check_mesh(sp.mesh, locate=True, changed=sp.changed, known_pairs=guard._known_pairs(first, sp.kept_faces))
+    full = check_mesh(sp.mesh, locate=True)
+    assert inc.self_intersections == full.self_intersections == first.self_intersections
+    assert np.array_equal(inc.intersecting_pairs, full.intersecting_pairs)
+    assert inc.problems == full.problems
 
 
 def test_input_defects_are_not_chased(sphere):

@@ -23,7 +23,7 @@ import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from numba import njit, prange
+from ._numba import njit, prange
 
 from .model import Mesh
 
@@ -73,8 +73,9 @@ def _plural(n: int, one: str, many: str | None = None) -> str:
     return f"{n} {one if n == 1 else (many or one + 's')}"
 
 
-def check_mesh(mesh: Mesh | list[Mesh], *, intersections: bool = True,
-               locate: bool = False) -> CheckResult | list[CheckResult]:
+def check_mesh(mesh: Mesh | list[Mesh], *, intersections: bool = True, locate: bool = False,
+               changed: np.ndarray | None = None, known_pairs: np.ndarray | None = None
+               ) -> CheckResult | list[CheckResult]:
     """Check a mesh (or each body of a multi-body file) for print-readiness.
 
     Parameters
@@ -86,7 +87,13 @@ def check_mesh(mesh: Mesh | list[Mesh], *, intersections: bool = True,
     locate : bool
         Also set ``bad_faces`` (bool per face): degenerate faces and faces in
         a self-intersecting pair, from the same passes (the guarded stages
-        repair around them).
+        repair around them), and ``intersecting_pairs`` (K, 2).
+    changed, known_pairs : optional
+        Incremental self-intersection test after a local edit: ``changed`` is
+        a bool mask of the faces that are new or moved, ``known_pairs`` the
+        intersecting pairs among the other faces (current face indices, from
+        an earlier check's ``intersecting_pairs``). Only pairs involving a
+        changed face are searched for; everything else is checked in full.
 
     Returns
     -------
@@ -95,14 +102,16 @@ def check_mesh(mesh: Mesh | list[Mesh], *, intersections: bool = True,
     if isinstance(mesh, (list, tuple)):
         return [check_mesh(m, intersections=intersections, locate=locate) for m in mesh]
     t0 = time.perf_counter()
-    res = _check(mesh, intersections, locate)
+    if (changed is None) != (known_pairs is None):
+        raise ValueError("changed and known_pairs go together")
+    res = _check(mesh, intersections, locate, changed, known_pairs)
     res.name = mesh.name
     res.print_ready = not res.problems
     res.seconds = round(time.perf_counter() - t0, 4)
     return res
 
 
-def _check(mesh: Mesh, intersections: bool, locate: bool = False) -> CheckResult:
+def _check(mesh: Mesh, intersections: bool, locate: bool = False, changed=None, known_pairs=None) -> CheckResult:
     from .selfintersect import TriangleBVH, canonical_vertex_ids, count_self_intersections, self_intersections
 
     v = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
@@ -179,10 +188,20 @@ def _check(mesh: Mesh, intersections: bool, locate: bool = False) -> CheckResult
 
     if locate:
         res.bad_faces = deg.copy()
-    if intersections and locate:
-        pairs = np.asarray(self_intersections(v, f, weld=False, bvh=bvh), dtype=np.int64).reshape(-1, 2)
+    if intersections and (locate or changed is not None):
+        if changed is None:
+            pairs = np.asarray(self_intersections(v, f, weld=False, bvh=bvh), dtype=np.int64).reshape(-1, 2)
+        else:
+            # Pairs of two unchanged faces are known; the rest have a changed face.
+            fresh = self_intersections(v, f, weld=False, bvh=bvh, among=changed) if changed.any() else None
+            pairs = np.asarray(known_pairs, dtype=np.int64).reshape(-1, 2)
+            if fresh is not None and len(fresh):
+                pairs = np.concatenate([pairs, fresh])
+                pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
         res.self_intersections = int(len(pairs))
-        res.bad_faces[pairs.ravel()] = True
+        if locate:
+            res.bad_faces[pairs.ravel()] = True
+            res.intersecting_pairs = pairs
     elif intersections:
         res.self_intersections = count_self_intersections(v, f, weld=False, bvh=bvh)
     if intersections:

@@ -83,19 +83,28 @@ def inside_voxel_count(volume: Volume, iso: float, inside: str, label: int | Non
     return n
 
 
-def process_mesh(mesh: Mesh, opts: ExtractOptions, *, label_map: bool = False
-                 ) -> tuple[Mesh, list[dict], list[str], Mesh, object]:
-    """Run cleanup, smoothing and decimation on an extracted surface.
+@dataclass
+class Processed:
+    """What :func:`process_mesh` made of an extracted surface."""
 
-    Returns the final mesh, stage records, warnings, the reference the
-    deviation is measured against (the surface after cleanup: components the
-    user asked to drop are not a deviation), and the final mesh's
-    print-readiness check when the guarded stages already ran it (else None).
-    """
+    mesh: Mesh
+    stages: list[dict]
+    warnings: list[str]
+    #: the surface the deviation is measured against: the one after cleanup
+    #: (components the user asked to drop are not a deviation)
+    reference: Mesh
+    #: the final mesh's print-readiness check when the guarded stages ran it
+    check: object = None
+    #: Future of the reference's :class:`~mcube.stages.deviation.PreparedSurface`
+    prepared_reference: object = None
+
+
+def process_mesh(mesh: Mesh, opts: ExtractOptions, *, label_map: bool = False) -> Processed:
+    """Run cleanup, smoothing and decimation on an extracted surface."""
     stages: list[dict] = []
     warnings: list[str] = []
     if opts.raw:
-        return mesh, stages, warnings, mesh, None
+        return Processed(mesh, stages, warnings, mesh)
     if opts.keep_largest or opts.min_volume_mm3 > 0:
         from .stages.clean import remove_components
 
@@ -113,14 +122,24 @@ def process_mesh(mesh: Mesh, opts: ExtractOptions, *, label_map: bool = False
         decimation = {"reduction": opts.decimate, "target_faces": opts.target_faces,
                       "max_error_mm": opts.max_error_mm}
     if iterations <= 0 and decimation is None:
-        return mesh, stages, warnings, reference, None
+        return Processed(mesh, stages, warnings, reference)
+    prepared = []
+
+    def prepare_reference():
+        # The reference's half of the deviation measurement depends on it
+        # alone: prepared on the core that decimation (serial) leaves idle.
+        from .stages.deviation import prepare_in_background
+
+        prepared.append(prepare_in_background(reference))
+
     from .stages.guard import smooth_and_decimate
 
-    g = smooth_and_decimate(mesh, smooth_iterations=iterations, pass_band=opts.pass_band, decimation=decimation)
+    g = smooth_and_decimate(mesh, smooth_iterations=iterations, pass_band=opts.pass_band, decimation=decimation,
+                            while_decimating=prepare_reference if opts.deviation else None)
     stages += g.stages
     warnings += g.warnings
     g.check.seconds = round(g.check_seconds, 4)
-    return g.mesh, stages, warnings, reference, g.check
+    return Processed(g.mesh, stages, warnings, reference, g.check, prepared[0] if prepared else None)
 
 
 def mesh_one(target: Target, opts: ExtractOptions, *, release: bool = False) -> Result:
@@ -194,7 +213,8 @@ def finish_mesh(raw: Mesh, stages: list[dict], opts: ExtractOptions, *, target: 
     from .check import check_mesh
     from .stages.measure import measure
 
-    mesh, post, warnings, reference, chk = process_mesh(raw, opts, label_map=label_map)
+    done = process_mesh(raw, opts, label_map=label_map)
+    mesh, post, warnings, reference, chk = done.mesh, done.stages, done.warnings, done.reference, done.check
     stages = stages + post
     shown = target.label if target.label is not None else target.report_label
     mesh = mesh.copy_with(label=shown, name=target.name, color=target.color)
@@ -221,7 +241,8 @@ def finish_mesh(raw: Mesh, stages: list[dict], opts: ExtractOptions, *, target: 
         from .stages.deviation import surface_deviation
 
         t0 = time.perf_counter()
-        dmax, dmean = surface_deviation(mesh, reference)
+        prepared = done.prepared_reference.result() if done.prepared_reference is not None else None
+        dmax, dmean = surface_deviation(mesh, reference, prepared_b=prepared)
         rep["max_deviation_mm"], rep["mean_deviation_mm"] = float(dmax), float(dmean)
         stages.append({"name": "deviation", "seconds": round(time.perf_counter() - t0, 4),
                        "faces": mesh.n_faces, "volume_mm3": rep["volume_mm3"]})

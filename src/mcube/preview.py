@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-from numba import njit
+from ._numba import njit
 
 from .errors import EmptyResultError, UsageError
 from .model import Mesh

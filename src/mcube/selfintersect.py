@@ -58,7 +58,7 @@ them neighbours sharing one vertex; the BVH build is ~0.2 s of CPU.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from ._numba import njit, prange
 
 #: Triangles per BVH leaf.
 LEAF = 4
@@ -702,11 +702,13 @@ _CHUNKS = 64
 
 
 @njit(cache=True, parallel=True)
-def _run(V, F, CF, NRM, TOL, skip, TB, NB, logp, items, offsets, out):
+def _run(V, F, CF, NRM, TOL, skip, TB, NB, logp, items, offsets, out, slot):
     """Intersecting pairs per work item; with ``out`` sized to the total, item
     ``w`` also writes its pairs at ``out[offsets[w]:]`` (disjoint regions, so
-    the second pass runs in parallel too). One function for both passes: numba
-    compiles the inlined narrow phase once, not once per caller."""
+    the second pass runs in parallel too). With ``slot > 0`` item ``w`` writes
+    its first ``slot`` pairs to ``out[w * slot:]`` instead, so one pass both
+    counts and lists when no item finds more. One function for all passes:
+    numba compiles the inlined narrow phase once, not once per caller."""
     n_items = items.shape[0]
     counts = np.zeros(n_items, dtype=np.int64)
     write = out.shape[0] > 0
@@ -716,7 +718,11 @@ def _run(V, F, CF, NRM, TOL, skip, TB, NB, logp, items, offsets, out):
             b = items[w, 1]
             if a != b and not _overlap(NB, a, NB, b):
                 continue
-            counts[w] = _traverse(a, b, V, F, CF, NRM, TOL, skip, TB, NB, logp, out, offsets[w] if write else 0)
+            if slot > 0:
+                counts[w] = _traverse(a, b, V, F, CF, NRM, TOL, skip, TB, NB, logp,
+                                      out[w * slot:(w + 1) * slot], 0)
+            else:
+                counts[w] = _traverse(a, b, V, F, CF, NRM, TOL, skip, TB, NB, logp, out, offsets[w] if write else 0)
     return counts
 
 
@@ -845,6 +851,9 @@ def _prepare(V, FS, canon, weld, TB):
     return Vn, Fn, CF, nrm, tol, skip
 
 
+#: Pairs each work item can list in the one-pass search (:meth:`_Prepared.all_pairs`).
+_SLOT = 8
+
 #: Subsets larger than this fraction of the faces use the full traversal.
 _SUBSET_FULL = 0.15
 
@@ -874,14 +883,25 @@ class _Prepared:
 
     def counts(self):
         return _run(*self.args(), self.items, np.zeros(self.items.shape[0], dtype=np.int64),
-                    np.empty((0, 2), dtype=np.int64))
+                    np.empty((0, 2), dtype=np.int64), 0)
 
     def pairs(self, counts):
         """All pairs, in tree order (i, j), given the per-item counts of the first pass."""
         offsets = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
         out = np.empty((int(counts.sum()), 2), dtype=np.int64)
-        _run(*self.args(), self.items, offsets, out)
+        _run(*self.args(), self.items, offsets, out, 0)
         return out
+
+    def all_pairs(self):
+        """``(counts, pairs)`` in one traversal when every work item finds at most
+        :data:`_SLOT` pairs (a print-ready or nearly print-ready mesh), else two."""
+        n = self.items.shape[0]
+        out = np.empty((n * _SLOT, 2), dtype=np.int64)
+        counts = _run(*self.args(), self.items, np.zeros(n, dtype=np.int64), out, _SLOT)
+        if counts.max(initial=0) > _SLOT:
+            return counts, self.pairs(counts)
+        filled = np.arange(_SLOT)[None, :] < counts[:, None]
+        return counts, out.reshape(n, _SLOT, 2)[filled]
 
     def subset_pairs(self, among, count_only=False):
         """Pairs (tree positions) with at least one face in ``among`` (original indices or mask)."""
@@ -905,8 +925,7 @@ class _Prepared:
             # A query per face descends from the root (~5 us per face on the CT
             # surface, 7x the dual-tree traversal's share): for big subsets
             # the full traversal, filtered, is cheaper and finds the same pairs.
-            counts = self.counts()
-            pairs = self.pairs(counts) if counts.sum() else none
+            counts, pairs = self.all_pairs()
             pairs = pairs[in_sub[pairs].any(axis=1)]
             return np.array([len(pairs)]), pairs
         counts = _run_subset(*self.args(), sub, in_sub, np.zeros(sub.size, dtype=np.int64), none)
@@ -973,8 +992,7 @@ def self_intersections(vertices: np.ndarray, faces: np.ndarray, max_pairs: int |
     if among is not None:
         counts, tree_pairs = prep.subset_pairs(among)
     else:
-        counts = prep.counts()
-        tree_pairs = prep.pairs(counts) if counts.sum() else None
+        counts, tree_pairs = prep.all_pairs()
     if counts.sum() == 0:
         return np.zeros((0, 2), dtype=np.int64)
     pairs = np.sort(prep.bvh.order[tree_pairs], axis=1)

@@ -357,14 +357,25 @@ class _Decoder:
         self._multi: dict[Path, object] = {}
 
     def raw(self, fr: _Frame) -> np.ndarray:
+        h = fr.header
+        if fr.frame is None:
+            try:
+                arr = _read_native(h)
+            except MemoryError:
+                raise ResourceError(f"not enough memory to decode {h.path}") from None
+            except Exception:  # noqa: BLE001 - cut short or unreadable
+                raise _CorruptFile(h.path) from None
+            if arr is not None:  # the common case, without importing pydicom (0.12 s)
+                if arr.shape != (h.rows, h.cols):
+                    raise _CorruptFile(h.path)
+                return arr
         import pydicom
         from pydicom.pixels import pixel_array
         from pydicom.uid import UID
 
-        h = fr.header
         try:
-            arr = _read_native(h) if fr.frame is None else None
-            if arr is None and fr.frame is None and h.transfer_syntax and not UID(h.transfer_syntax).is_deflated:
+            arr = None
+            if fr.frame is None and h.transfer_syntax and not UID(h.transfer_syntax).is_deflated:
                 try:
                     # Reads only the pixel module and Pixel Data: the fastest path.
                     arr = pixel_array(h.path)
@@ -449,13 +460,18 @@ def _check_pixels(header: SliceHeader) -> None:
         )
 
 
+#: Implicit and explicit VR little endian, explicit big endian: no pydicom needed to know.
+_UNCOMPRESSED = frozenset({"1.2.840.10008.1.2", "1.2.840.10008.1.2.1", "1.2.840.10008.1.2.2"})
+
+
 def _is_truncated(h: SliceHeader) -> bool:
     """Uncompressed pixel data longer than the whole file: certainly cut short."""
-    from pydicom.uid import UID
+    if h.transfer_syntax and h.transfer_syntax not in _UNCOMPRESSED:
+        from pydicom.uid import UID
 
-    ts = UID(h.transfer_syntax) if h.transfer_syntax else None
-    if ts is not None and (not ts.is_transfer_syntax or ts.is_compressed or ts.is_deflated):
-        return False  # unknown syntax: the decoder decides (and skips the file if it fails)
+        ts = UID(h.transfer_syntax)
+        if not ts.is_transfer_syntax or ts.is_compressed or ts.is_deflated:
+            return False  # unknown syntax: the decoder decides (and skips the file if it fails)
     if not (h.rows and h.cols and h.bits_allocated):
         return True
     need = h.rows * h.cols * h.n_frames * h.samples_per_pixel * h.bits_allocated // 8

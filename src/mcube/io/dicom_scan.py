@@ -606,8 +606,6 @@ def scan_dicom(path: str | os.PathLike, *, recursive: bool = True) -> DicomScan:
     InputFormatError
         ``path`` is a single file that is not DICOM.
     """
-    pydicom = import_pydicom()
-
     path = Path(path)
     if not path.exists():
         raise InputNotFoundError(f"{path} does not exist")
@@ -642,7 +640,9 @@ def scan_dicom(path: str | os.PathLike, *, recursive: bool = True) -> DicomScan:
                 if ds is None:
                     # Pixel Data is parsed but deferred (not read): its offset
                     # lets the loader read native pixels straight into numpy.
-                    ds = pydicom.dcmread(f, force=True, defer_size=1024, specific_tags=SCAN_TAGS + ["PixelData"])
+                    # (imported only then: 0.12 s of a 0.3 s series load)
+                    ds = import_pydicom().dcmread(f, force=True, defer_size=1024,
+                                                  specific_tags=SCAN_TAGS + ["PixelData"])
                     parse_all(ds)
                 modality = _non_image_modality(ds)
                 uid = str(ds.get("SeriesInstanceUID", ""))

@@ -703,7 +703,7 @@ _COMPILED: dict = {}
 def _jit(fn):
     """numba-compile ``fn`` on first use (cached on disk after the first build)."""
     if fn.__name__ not in _COMPILED:
-        import numba
+        from .._numba import numba
 
         _bind_helpers()
         _COMPILED[fn.__name__] = numba.njit(cache=True, nogil=True)(fn)
@@ -901,7 +901,7 @@ def _bind_helpers():
     global _closest_sq_jit, _cluster_dist2_jit, _tol_check_jit
     global _edge_error_jit, _build_refs_jit, _init_kernel_jit, _ring_topology_jit
     if _tol_check_jit is None:
-        import numba
+        from .._numba import numba
 
         # the exact point-to-triangle distance lives in deviation.py (already compiled there)
         from .deviation import _closest_sq
@@ -1311,8 +1311,8 @@ def decimate(
             if n_tet:
                 msg += f"; {n_tet} specks are down to 4 faces (remove them with --min-volume)"
         warnings.append(msg)
-    for w in warnings:
-        log.warning(w)
+    for w in warnings:  # the caller reports them (an attempt the guard discards must not)
+        log.debug("decimation: %s", w)
     return result(V, F, vertex_map(run), run.sweeps, run.skipped, err, run)
 
 

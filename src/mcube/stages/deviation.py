@@ -65,7 +65,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from numba import njit, prange
+from .._numba import njit, prange
 
 from ..model import Mesh
 
@@ -101,7 +101,8 @@ class Deviation:
 
 
 def surface_deviation(mesh_a: Mesh, mesh_b: Mesh, *, samples_per_mm2: float | None = None,
-                      max_samples: int = 500_000) -> tuple[float, float]:
+                      max_samples: int = 500_000, prepared_b: "PreparedSurface | None" = None
+                      ) -> tuple[float, float]:
     """Two-sided (Hausdorff-style) deviation between two surfaces.
 
     Parameters
@@ -114,6 +115,8 @@ def surface_deviation(mesh_a: Mesh, mesh_b: Mesh, *, samples_per_mm2: float | No
     max_samples : int
         Cap on lattice samples per side (vertices come on top); the spacing
         widens to respect it.
+    prepared_b : PreparedSurface, optional
+        ``mesh_b`` prepared ahead (:func:`prepare_in_background`); same result.
 
     Returns
     -------
@@ -123,29 +126,63 @@ def surface_deviation(mesh_a: Mesh, mesh_b: Mesh, *, samples_per_mm2: float | No
     mean_mm : float
         Mean of the two area-weighted one-sided mean distances.
     """
-    d = deviation_details(mesh_a, mesh_b, samples_per_mm2=samples_per_mm2, max_samples=max_samples)
+    d = deviation_details(mesh_a, mesh_b, samples_per_mm2=samples_per_mm2, max_samples=max_samples,
+                          prepared_b=prepared_b)
     return d.max_mm, d.mean_mm
 
 
+class PreparedSurface:
+    """One side of a measurement made ready: Morton-ordered, per-face figures, nearest-triangle grid.
+
+    Everything here depends on that mesh alone, so the pipeline prepares the
+    reference surface on the idle core while decimation (one core) runs.
+    """
+
+    def __init__(self, mesh: Mesh):
+        if mesh.is_empty:
+            raise ValueError("surface deviation needs two non-empty meshes")
+        self.v, self.f = _spatial_order(*_finite(mesh))
+        self.longest, self.first_edge, self.area = _face_stats(self.v, self.f)
+        self.grid = _Grid(self.v, self.f, self.longest)
+
+
+def prepare_in_background(mesh: Mesh):
+    """Start :class:`PreparedSurface` of ``mesh`` in a thread; returns a Future.
+
+    The kernels it runs release the GIL, so this overlaps with the caller's
+    work. ``.result()`` re-raises whatever the preparation raised.
+    """
+    import threading
+    from concurrent.futures import Future
+
+    fut: Future = Future()
+
+    def work():
+        try:
+            fut.set_result(PreparedSurface(mesh))
+        except BaseException as exc:  # handed to the caller's .result()
+            fut.set_exception(exc)
+
+    threading.Thread(target=work, name="mcube-deviation-prepare", daemon=True).start()
+    return fut
+
+
 def deviation_details(mesh_a: Mesh, mesh_b: Mesh, *, samples_per_mm2: float | None = None,
-                      max_samples: int = 500_000) -> Deviation:
+                      max_samples: int = 500_000, prepared_b: PreparedSurface | None = None) -> Deviation:
     """:func:`surface_deviation` with both directions and the sampling bound."""
     if mesh_a.is_empty or mesh_b.is_empty:
         raise ValueError("surface deviation needs two non-empty meshes")
-    va, fa = _spatial_order(*_finite(mesh_a))
-    vb, fb = _spatial_order(*_finite(mesh_b))
     if samples_per_mm2 is not None and not samples_per_mm2 > 0:
         raise ValueError(f"samples_per_mm2 must be positive, got {samples_per_mm2}")
-    ea, e0a, area_a = _face_stats(va, fa)
-    eb, e0b, area_b = _face_stats(vb, fb)
+    a = PreparedSurface(mesh_a)
+    b = prepared_b if prepared_b is not None else PreparedSurface(mesh_b)
     if samples_per_mm2 is not None:
         h = 1.0 / np.sqrt(samples_per_mm2)
     else:
-        h = 0.5 * min(_median(e0a), _median(e0b))
-    h = max(h, _spacing_for_budget(ea, max_samples), _spacing_for_budget(eb, max_samples))
-    grid_a, grid_b = _Grid(va, fa, ea), _Grid(vb, fb, eb)
-    max_ab, mean_ab, n_ab = _one_sided(va, fa, ea, area_a, grid_b, h)
-    max_ba, mean_ba, n_ba = _one_sided(vb, fb, eb, area_b, grid_a, h)
+        h = 0.5 * min(_median(a.first_edge), _median(b.first_edge))
+    h = max(h, _spacing_for_budget(a.longest, max_samples), _spacing_for_budget(b.longest, max_samples))
+    max_ab, mean_ab, n_ab = _one_sided(a.v, a.f, a.longest, a.area, b.grid, h)
+    max_ba, mean_ba, n_ba = _one_sided(b.v, b.f, b.longest, b.area, a.grid, h)
     return Deviation(
         max_mm=max(max_ab, max_ba),
         mean_mm=0.5 * (mean_ab + mean_ba),
@@ -291,7 +328,7 @@ def _lattice_points(v, f, n):
 # --------------------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _face_stats(V, F):
     """Longest edge, first-edge length and area of every face."""
     m = F.shape[0]
@@ -392,7 +429,7 @@ def _quadrature(F, n, dist_v, owner, dist_l, area):
     return weighted, total, plain / m
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _triangle_boxes(V, F):
     """Per-triangle boxes ``(xmin, ymin, zmin, xmax, ymax, zmax)`` and the box of them all."""
     m = F.shape[0]
@@ -468,7 +505,7 @@ def _cell_range(TB, t, origin, cell, dims, eps):
     return x0, x1, y0, y1, z0, z1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _item_count(TB, origin, cell, dims):
     """Number of (cell, triangle) entries :func:`_grid_build` would make."""
     eps = 1e-9 * cell
@@ -479,7 +516,7 @@ def _item_count(TB, origin, cell, dims):
     return total
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _grid_build(TB, origin, cell, dims):
     """Counting sort of triangles into every cell their (slightly grown) box touches.
 
@@ -543,7 +580,7 @@ def _spread10(x):
     return x
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _morton_frame(V):
     """Origin and inverse cell size of a 1024^3 grid over the finite vertices."""
     lo = np.full(3, np.inf)
@@ -563,7 +600,7 @@ def _morton_frame(V):
     return lo, (1023.0 / extent if extent > 0 else 1.0)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _morton_keys(X, lo, inv_cell):
     """30-bit Morton code of each row's cell (1024 cells per axis; non-finite rows get 0)."""
     n = X.shape[0]
@@ -580,7 +617,7 @@ def _morton_keys(X, lo, inv_cell):
     return keys
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _radix_argsort(keys):
     """Stable argsort of 30-bit keys: three counting-sort passes of 10 bits, keys carried along."""
     n = keys.shape[0]
@@ -605,7 +642,7 @@ def _radix_argsort(keys):
     return idx
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _renumber(V, F, perm, lo, inv_cell):
     """Vertices in ``perm`` order, faces renumbered and sorted by the Morton code of their centroid."""
     n = V.shape[0]

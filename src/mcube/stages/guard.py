@@ -10,20 +10,35 @@ crossings. A mesh that claims to be print-ready must have none.
 Checking after every stage costs a full self-intersection test each time, so
 :func:`smooth_and_decimate` checks once, at the end, and repairs locally:
 
-1. smooth, decimate, and run the print-readiness check on the result;
-2. if it found defects, map the defective output faces back to the input
-   vertices they were merged from (``DecimationResult.vertex_map``), put those
-   vertices (grown by a ring or two) back where the unsmoothed surface had
-   them, *freeze* them so decimation leaves them alone, and redo the
-   decimation; check again, growing the region each round.
+1. smooth; shells whose volume collapsed (specks of a voxel or two, where the
+   96 degenerate faces were) go back as extracted - same connectivity, so one
+   signed volume per shell finds them - and stay out of the decimation;
+2. decimate, and run the print-readiness check on the result;
+3. if it found defects, map the defective output faces back to the input
+   vertices merged into them (``DecimationResult.vertex_map``) and
+   :func:`splice` the input surface back in around them: those collapses are
+   undone in place, with no second decimation, and the next check searches
+   only the new faces for intersections (``check_mesh(changed=...)``). A
+   vertex comes back first at its smoothed position (most crossings are the
+   decimation's), and if the damage persists, where the input had it; the
+   region grows each round.
 
-The repaired region is tiny (specks, trabeculae) and the rest of the surface
-keeps its smoothing and decimation. When the defects cannot be localised
-(they were in the input) or do not go away in a few rounds, the result is the
-input surface with a warning - never a worse mesh than the one given.
+Measured on the pancreas bone at 50 %: 22 crossing pairs after decimation,
+two rounds, 10 451 of 424 k vertices put back (the specks, mostly), 424 012
+faces for a target of 423 871; the repair costs 0.3 s where re-decimating
+with the region frozen cost 1.8 s. At 90 % (247 crossings) seven rounds
+reach a print-ready 85.7 %, where re-decimation never converged and the
+guard fell back to the undecimated surface.
+
+When splicing misses the face target by more than 1 %, the decimation is run
+once more with the repaired region frozen, and kept if it checks clean. When
+the defects cannot be localised (they were in the input) or do not go away
+in :data:`MAX_ROUNDS` rounds, the result is the input surface with a warning -
+never a worse mesh than the one given.
 """
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, field
 
@@ -31,8 +46,10 @@ import numpy as np
 
 from ..model import Mesh
 
-#: Repair rounds before giving up (each grows the repaired region by a ring).
-MAX_ROUNDS = 4
+log = logging.getLogger("mcube")
+
+#: Repair rounds before giving up (each a splice and an incremental check, ~0.1 s on 424 k faces).
+MAX_ROUNDS = 8
 
 
 @dataclass
@@ -48,23 +65,39 @@ class Guarded:
     check_seconds: float = 0.0
 
 
-def bad_faces(mesh: Mesh, chk, source: Mesh, vertex_map: np.ndarray | None) -> np.ndarray:
+class _Shells:
+    """The input's face components and their volumes, computed once per guard run."""
+
+    def __init__(self, source: Mesh):
+        from ..topology import face_components
+        from .clean import component_volumes
+
+        self.n, self.face_label = face_components(source.faces, source.n_vertices)
+        self.vertex_label = np.full(source.n_vertices, -1, dtype=np.int64)
+        self.vertex_label[source.faces] = self.face_label[:, None]
+        self.volume = component_volumes(source.vertices, source.faces, self.face_label, self.n)
+
+    def collapsed(self, volume: np.ndarray) -> np.ndarray:
+        """Shells whose volume changed sign or shrank below a quarter (a speck about to invert)."""
+        return (np.sign(volume) != np.sign(self.volume)) | (np.abs(volume) < 0.25 * np.abs(self.volume))
+
+
+def bad_faces(mesh: Mesh, chk, source: Mesh, vertex_map: np.ndarray | None, shells: _Shells | None = None
+              ) -> np.ndarray:
     """Faces of ``mesh`` behind a failed check: degenerate, crossing, or in a flipped shell.
 
     A shell is flipped when its signed volume changed sign against the shell
     of ``source`` it came from (``vertex_map``: source vertex -> mesh vertex),
     or shrank below a quarter of it (a speck about to turn inside out).
     """
-    from ..topology import face_components
     from .clean import component_volumes
 
     f = mesh.faces
     located = getattr(chk, "bad_faces", None)  # degenerate and crossing faces (check_mesh(locate=True))
     bad = np.zeros(len(f), dtype=bool) if located is None else located.copy()
     if chk.inverted_shells:
-        n, flab = face_components(source.faces, source.n_vertices)
-        vlab = np.full(source.n_vertices, -1, dtype=np.int64)
-        vlab[source.faces] = flab[:, None]
+        shells = shells or _Shells(source)
+        n = shells.n
         # the source shell of each output face, through any source vertex merged into its first vertex
         rep = np.full(mesh.n_vertices, -1, dtype=np.int64)
         if vertex_map is None:
@@ -73,11 +106,9 @@ def bad_faces(mesh: Mesh, chk, source: Mesh, vertex_map: np.ndarray | None) -> n
             ok = vertex_map >= 0
             rep[vertex_map[ok]] = np.nonzero(ok)[0]
         first = rep[f[:, 0]]
-        shell = np.where(first >= 0, vlab[first], n)  # n: no input vertex maps here (not attributable)
-        vb = component_volumes(source.vertices, source.faces, flab, n + 1)
+        shell = np.where(first >= 0, shells.vertex_label[np.maximum(first, 0)], n)  # n: not attributable
         va = component_volumes(mesh.vertices, f, shell, n + 1)
-        flipped = (np.sign(va) != np.sign(vb)) | (np.abs(va) < 0.25 * np.abs(vb))
-        flipped[n] = False
+        flipped = np.append(shells.collapsed(va[:n]), False)
         bad |= flipped[shell]
     return bad
 
@@ -91,6 +122,103 @@ def _grow(region: np.ndarray, faces: np.ndarray, rings: int) -> np.ndarray:
     return region
 
 
+@dataclass
+class _Splice:
+    mesh: Mesh
+    vertex_map: np.ndarray
+    changed: np.ndarray  # bool per face of ``mesh``: new faces
+    kept_faces: np.ndarray  # new index of each face of the old mesh, -1 if replaced
+    split: np.ndarray  # bool per source vertex: now a vertex of its own, at its source position
+
+
+def splice(source: Mesh, out: Mesh, vertex_map: np.ndarray, region: np.ndarray, max_passes: int = 8) -> _Splice:
+    """Put the input surface back around ``region``, undoing only the collapses there.
+
+    An edge-collapse decimation maps every input vertex to the output vertex
+    it was merged into (``vertex_map``), and every output face is the image of
+    an input face. So the collapses of a few output vertices can be undone
+    without decimating again: every input vertex merged into an output vertex
+    that absorbed a ``region`` vertex becomes a vertex of its own again, at
+    its ``source`` position, and the input faces around them come back. The
+    rest of ``out`` (its vertices, faces and their order) is untouched, so a
+    check only has to look at the new faces. With the identity map this
+    simply puts ``region`` back at its ``source`` positions.
+
+    Undoing some collapses but not their neighbours' can make two faces
+    share an edge the same way round (the neighbours' collapses relied on
+    the undone ones for their link condition). Such an edge's merged
+    endpoints are taken apart too, until no directed edge of the patch
+    repeats (a few passes at most).
+    """
+    nvo = out.n_vertices
+    mapped = vertex_map >= 0
+    target = np.where(mapped, vertex_map, 0)
+    gone = np.zeros(nvo, dtype=bool)  # output vertices whose clusters are taken apart
+    gone[vertex_map[region & mapped]] = True
+    for _ in range(max_passes):
+        split = mapped & gone[target]
+        n_split = int(split.sum())
+        vm = vertex_map.copy()
+        vm[split] = nvo + np.arange(n_split)
+        keep = ~gone[out.faces].any(axis=1)
+        Fn = vm[source.faces[split[source.faces].any(axis=1)]]
+        Fn = Fn[(Fn[:, 0] != Fn[:, 1]) & (Fn[:, 1] != Fn[:, 2]) & (Fn[:, 0] != Fn[:, 2])]
+        # the patch's directed edges: its new faces and the kept faces around them
+        near = np.zeros(nvo + n_split, dtype=bool)
+        near[Fn.ravel()] = True
+        ring = out.faces[keep & near[out.faces].any(axis=1)]
+        P = np.concatenate([Fn, ring])
+        e = np.stack([P.ravel(), np.roll(P, -1, axis=1).ravel()], axis=1)
+        key = e[:, 0] * np.int64(nvo + n_split) + e[:, 1]
+        uniq, count = np.unique(key, return_counts=True)
+        rep = uniq[count > 1]
+        if rep.size == 0:
+            break
+        ends = np.concatenate([rep // (nvo + n_split), rep % (nvo + n_split)])
+        ends = ends[ends < nvo]
+        if not (~gone[ends]).any():
+            break  # nothing left to take apart here; the check will say what is wrong
+        gone[ends] = True
+    V = np.concatenate([out.vertices, source.vertices[split]])
+    F = np.concatenate([out.faces[keep], Fn])
+    used = np.ones(V.shape[0], dtype=bool)
+    used[:nvo][gone] = False  # every face that used them was replaced
+    remap = np.cumsum(used) - 1
+    F = remap[F]
+    vm = np.where(vm >= 0, remap[np.maximum(vm, 0)], -1)
+    changed = np.zeros(len(F), dtype=bool)
+    changed[int(keep.sum()):] = True
+    kept_faces = np.full(out.n_faces, -1, dtype=np.int64)
+    kept_faces[keep] = np.arange(int(keep.sum()))
+    V = V[used]
+    normals = None
+    if out.normals is not None:
+        from .decimate import vertex_normals
+
+        normals = vertex_normals(V, F)
+    return _Splice(out.copy_with(vertices=V, faces=F, normals=normals), vm, changed, kept_faces, split)
+
+
+def _moved(smoothed: Mesh, out: Mesh, region: np.ndarray) -> _Splice:
+    """No decimation: the same mesh with ``region`` at its ``smoothed`` (put-back) positions."""
+    mesh = out.copy_with(vertices=smoothed.vertices)
+    changed = region[out.faces].any(axis=1)
+    kept = np.where(changed, -1, np.arange(out.n_faces))
+    return _Splice(mesh, np.arange(out.n_vertices), changed, kept, region.copy())
+
+
+def _known_pairs(chk, kept_faces: np.ndarray) -> np.ndarray:
+    """The earlier check's intersecting pairs between two faces that were kept, renumbered."""
+    pairs = getattr(chk, "intersecting_pairs", np.zeros((0, 2), dtype=np.int64))
+    p = kept_faces[pairs]
+    return np.sort(p[(p >= 0).all(axis=1)], axis=1)
+
+
+def _edge_defects(chk) -> tuple:
+    return (chk.boundary_edges, chk.nonmanifold_edges, chk.nonmanifold_vertices, chk.misoriented_edges,
+            chk.duplicate_faces)
+
+
 def _stage(name: str, seconds: float, mesh: Mesh, **extra) -> dict:
     from .measure import signed_volume
 
@@ -101,7 +229,8 @@ def _stage(name: str, seconds: float, mesh: Mesh, **extra) -> dict:
 
 
 def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: float = 0.1,
-                        decimation: dict | None = None, max_rounds: int = MAX_ROUNDS) -> Guarded:
+                        decimation: dict | None = None, max_rounds: int = MAX_ROUNDS,
+                        while_decimating=None) -> Guarded:
     """Taubin-smooth and decimate ``mesh``, then verify and repair locally.
 
     Parameters
@@ -117,6 +246,9 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
         (``reduction``, ``target_faces``, ``max_error_mm``); ``None``: no decimation.
     max_rounds : int
         Repair rounds before falling back to the input surface.
+    while_decimating : callable, optional
+        Called once, right before the decimation starts: decimation runs on
+        one core, so a caller can start background work on the other then.
 
     Returns
     -------
@@ -129,69 +261,124 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
 
     stages: list[dict] = []
     warnings: list[str] = []
+    timer = {"smooth": 0.0, "decimate": 0.0, "check": 0.0}
     t = time.perf_counter()
     smoothed = mesh
+    # Per input vertex: 0 decimated as usual, 1 kept out of the decimation
+    # (at its smoothed position), 2 put back where the input had it.
+    level = np.zeros(mesh.n_vertices, dtype=np.int8)
+    shells = None
     if smooth_iterations > 0:
+        from .clean import component_volumes
         from .smooth import taubin
 
         smoothed = taubin(mesh, smooth_iterations, pass_band=pass_band)
-    t_smooth = time.perf_counter() - t
+        # Specks (a voxel or two) shrink or turn inside out under smoothing:
+        # same connectivity, so one volume per shell finds them. They go back
+        # as extracted and stay out of the decimation.
+        shells = _Shells(mesh)
+        lost = shells.collapsed(component_volumes(smoothed.vertices, mesh.faces, shells.face_label, shells.n))
+        if lost.any():
+            level[lost[np.maximum(shells.vertex_label, 0)] & (shells.vertex_label >= 0)] = 2
+            smoothed = _put_back(smoothed, mesh, level)
+    timer["smooth"] += time.perf_counter() - t
 
-    t_dec = t_check = 0.0
-    restored = np.zeros(mesh.n_vertices, dtype=bool)
     dec_warnings: list[str] = []
+    target = None
+
+    def timed(key, fn, *a, **kw):
+        t0 = time.perf_counter()
+        r = fn(*a, **kw)
+        timer[key] += time.perf_counter() - t0
+        return r
 
     def run(frozen):
-        nonlocal t_dec, t_check, dec_warnings
-        t0 = time.perf_counter()
+        """Decimate the (partly restored) smoothed surface from scratch and check it in full."""
+        nonlocal dec_warnings, target
         if decimation is None:
             out, vmap = smoothed, None
         else:
             from .decimate import decimate
 
-            res = decimate(smoothed, frozen=frozen, **decimation)
-            out, vmap, dec_warnings = res.mesh, res.vertex_map, list(res.warnings)
-        t1 = time.perf_counter()
-        chk = check_mesh(out, locate=True)
-        t_dec += t1 - t0
-        t_check += time.perf_counter() - t1
-        return out, vmap, chk
+            res = timed("decimate", decimate, smoothed, frozen=frozen if frozen.any() else None, **decimation)
+            out, vmap, dec_warnings, target = res.mesh, res.vertex_map, list(res.warnings), res.target_faces
+        return out, vmap, timed("check", check_mesh, out, locate=True)
 
-    out, vmap, chk = run(None)
+    if while_decimating is not None:
+        while_decimating()
+    out, vmap, chk = run(level > 0)
     rounds = 0
+    spliced = False
     while not chk.print_ready and rounds < max_rounds:
-        bad = bad_faces(out, chk, mesh, vmap)
+        bad = bad_faces(out, chk, mesh, vmap, shells)
         if not bad.any():
             break  # open or non-manifold edges: not something a vertex can undo
         hit = np.zeros(out.n_vertices, dtype=bool)
         hit[out.faces[bad].ravel()] = True
         region = hit[vmap] & (vmap >= 0) if vmap is not None else hit
-        region = _grow(region, mesh.faces, rounds + 1)
-        if not (region & ~restored).any():
-            break  # the defects sit on input vertices already restored: the input's own
-        restored |= region
-        t0 = time.perf_counter()
-        v = smoothed.vertices.copy()
-        v[restored] = mesh.vertices[restored]
-        smoothed = smoothed.copy_with(vertices=v)
-        t_smooth += time.perf_counter() - t0
-        out, vmap, chk = run(restored if decimation is not None else None)
+        region = _grow(region, mesh.faces, 1 + rounds // 2)
+        if not (region & (level < 2)).any():
+            break  # the defects sit on input vertices already put back: the input's own
         rounds += 1
+        # Escalate around the damage: a decimated vertex first comes back
+        # undecimated but smoothed (most crossings are the decimation's, and
+        # such a patch fits its smoothed neighbours), one that already was
+        # goes back to the input. Without decimation there is only the input.
+        t0 = time.perf_counter()
+        level[region & ((level >= 1) | (decimation is None))] = 2
+        smoothed = _put_back(smoothed, mesh, level)
+        # Undo the collapses there in place: no second decimation, and the
+        # check only searches the new faces for intersections.
+        sp = splice(smoothed, out, vmap, region) if vmap is not None else _moved(smoothed, out, region)
+        level[sp.split & (level == 0)] = 1
+        timer["decimate" if decimation is not None else "smooth"] += time.perf_counter() - t0
+        new_chk = timed("check", check_mesh, sp.mesh, locate=True, changed=sp.changed,
+                        known_pairs=_known_pairs(chk, sp.kept_faces))
+        log.debug("guard round %d: %d defects (%s) -> %d vertices out of the decimation, %d put back -> %s",
+                  rounds, int(bad.sum()), "; ".join(chk.problems), int(np.count_nonzero(level == 1)),
+                  int(np.count_nonzero(level == 2)), "; ".join(new_chk.problems) or "print-ready")
+        if all(a <= b for a, b in zip(_edge_defects(new_chk), _edge_defects(chk))):
+            out, vmap, chk, spliced = sp.mesh, (sp.vertex_map if vmap is not None else None), new_chk, True
+        else:  # the undone collapses do not fit their neighbours' (rare): decimate again around them
+            out, vmap, chk = run(level > 0)
+            spliced = False
+
+    if spliced and chk.print_ready and target is not None and out.n_faces > 1.01 * target + 2:
+        # The repaired region is undecimated; when that misses the target by
+        # more than 1 %, decimate again with it frozen and keep that if sound.
+        kept_warnings = dec_warnings
+        again, again_map, again_chk = run(level > 0)
+        if again_chk.print_ready:
+            out, vmap, chk = again, again_map, again_chk
+        else:
+            n_in = mesh.n_faces
+            dec_warnings = kept_warnings + [
+                f"decimation reached {1 - out.n_faces / n_in:.1%} reduction (asked {1 - target / n_in:.1%}): "
+                f"{int(np.count_nonzero(level > 0))} vertices around crossings and collapsing specks were "
+                "left undecimated"]
 
     if not chk.print_ready and (smooth_iterations > 0 or decimation is not None):
-        t0 = time.perf_counter()
-        before = check_mesh(mesh)
-        t_check += time.perf_counter() - t0
+        before = timed("check", check_mesh, mesh)
         if len(before.problems) < len(chk.problems) or before.print_ready:
             warnings.append("smoothing and decimation could not keep the surface whole here; "
                             "the unsmoothed, undecimated surface was kept")
-            out, chk, restored[:] = mesh, before, True
+            out, chk = mesh, before
+            level[:] = 2
             dec_warnings = []
     warnings += dec_warnings
 
+    restored = int(np.count_nonzero(level == 2))
     if smooth_iterations > 0:
-        stages.append(_stage("smooth", t_smooth, smoothed, vertices_restored=int(restored.sum())))
+        stages.append(_stage("smooth", timer["smooth"], smoothed, vertices_restored=restored))
     if decimation is not None:
-        stages.append(_stage("decimate", t_dec, out, repair_rounds=rounds))
+        stages.append(_stage("decimate", timer["decimate"], out, repair_rounds=rounds))
     return Guarded(mesh=out, check=chk, stages=stages, warnings=warnings,
-                   restored_vertices=int(restored.sum()), rounds=rounds, check_seconds=t_check)
+                   restored_vertices=restored, rounds=rounds, check_seconds=timer["check"])
+
+
+def _put_back(smoothed: Mesh, source: Mesh, level: np.ndarray) -> Mesh:
+    """``smoothed`` with the level-2 vertices back at their ``source`` positions."""
+    back = level == 2
+    v = smoothed.vertices.copy()
+    v[back] = source.vertices[back]
+    return smoothed.copy_with(vertices=v)

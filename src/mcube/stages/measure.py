@@ -28,7 +28,7 @@ _KERNELS = None
 def _kernels():
     global _KERNELS
     if _KERNELS is None:
-        from numba import njit
+        from .._numba import njit
 
         @njit(cache=True, nogil=True)
         def six_volume(V, F, o):  # pragma: no cover - compiled

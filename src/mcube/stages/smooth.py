@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from .._numba import njit, prange
 
 from ..errors import UsageError
 from ..model import Mesh
