@@ -334,6 +334,20 @@ def section_scaling(tmp: Path, quick: bool) -> None:
                whole_growth <= 1.2)
 
 
+def _byte_compile_mcube() -> None:
+    """Write mcube's .pyc files once, as ``pip install .`` does at install time.
+
+    An editable install under PYTHONDONTWRITEBYTECODE=1 (this project's
+    machines set it) would otherwise recompile every mcube module in every
+    child process: ~0.1 s per command that no installed user pays.
+    """
+    import compileall
+
+    import mcube
+
+    compileall.compile_dir(str(Path(mcube.__file__).parent), quiet=1)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="skip the 512^3 cases")
@@ -345,6 +359,7 @@ def main() -> None:
         return
     import platform
 
+    _byte_compile_mcube()
     print(f"# mcube issue #6 benchmark: python {platform.python_version()}, {os.cpu_count()} CPUs, "
           f"{platform.machine()}, load average {os.getloadavg()[0]:.1f}, {time.strftime('%Y-%m-%d %H:%M')}")
     with tempfile.TemporaryDirectory(prefix="mcube-bench-") as d:

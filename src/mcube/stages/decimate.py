@@ -35,11 +35,12 @@ outcome would be the same). Tetrahedral specks are set aside for good. The outpu
 topology is checked; a mesh with more defects than the input is never
 returned (the input is, with a warning).
 
-``max_error_mm`` adds a per-collapse distance test (the merged input
-vertices and faces stay near the new faces and vice versa), then measures
-the whole result - certified from input to output face by face, on dense
-samples from output to input - and redoes the decimation with a tighter
-local tolerance in the rare case it is exceeded.
+``max_error_mm`` bisects on the face count (the collapse order does not
+depend on the target), measuring each candidate exactly and two-sided -
+certified from input to output face by face, on dense samples from output
+to input - and keeps the largest reduction within the bound (see
+:func:`_bounded_run`; a per-collapse tolerance test was tried first and
+took 40-150 s per attempt on CT bone).
 """
 from __future__ import annotations
 
@@ -86,7 +87,7 @@ class DecimationResult:
         Threshold sweeps run (of the last attempt, with ``max_error_mm``).
     skipped_collapses : int
         Collapse attempts that fast-simplification's own tests allow and the
-        safety tests (link condition, border rules, turn, frozen, tolerance)
+        safety tests (link condition, border rules, turn, frozen)
         refused; an edge refused in several sweeps counts each time.
     warnings : list of str
         One-line, user-facing notes (target not reached, input not manifold).
@@ -273,7 +274,7 @@ def _build_refs(F, falive, vstart, vcount, refs):  # pragma: no cover - compiled
 
 
 def _collapse_kernel(V, F64, frozen, target, agg, max_sweeps, cos2_fold, cos2_turn, min_n2,
-                     tol, spacing, V0, F0, rptr0, ridx0, head, tail, nxt0):  # pragma: no cover - compiled
+                     head, tail, nxt0):  # pragma: no cover - compiled
     """Threshold sweeps of safe edge collapses, in place.
 
     ``V`` (positions) and ``F`` (faces, relabelled) are working copies;
@@ -284,16 +285,14 @@ def _collapse_kernel(V, F64, frozen, target, agg, max_sweeps, cos2_fold, cos2_tu
     the normal it has before this collapse (both angles under 78 degrees);
     ``min_n2``: no new face may have a squared doubled area this small. Every current vertex stands
     for a cluster of input vertices: a linked list ``head[v] -> nxt0[...] ->
-    ... -> tail[v]`` (updated in place). With a finite ``tol`` each collapse
-    must also keep the surface within ``tol`` of the input ``(V0, F0)`` (see
-    :func:`_tol_check`; ``rptr0``/``ridx0``: input vertex -> faces).
+    ... -> tail[v]`` (updated in place).
 
     Returns ``(alive_faces, refusals, sweeps, input_defect_counts)``, the
     counts being open, non-manifold and misoriented edges and non-manifold
     vertices; ``refusals`` counts attempts the safety tests refused although
     fast-simplification's would pass: locked, not a 2-face edge, link
     condition, border/valence, turn,
-    non-finite position, tolerance.
+    non-finite position (and a seventh slot, unused).
     """
     # 32-bit vertex and face references inside: half the memory traffic of
     # the int64 arrays mcube passes around (2^29 faces at most)
@@ -307,11 +306,6 @@ def _collapse_kernel(V, F64, frozen, target, agg, max_sweeps, cos2_fold, cos2_tu
     p = np.zeros(3)
     dirty = np.zeros(m, np.bool_)
     reasons = np.zeros(7, np.int64)
-    check_tol = tol < np.inf
-    tol2 = tol * tol
-    FAN = 256
-    fanV = np.empty((3 * FAN, 3))
-    fanv = np.empty((FAN, 3), np.int64)
     mark = np.zeros(n, np.int32)
     stamp = 0
     emark = np.zeros(n, np.int32)
@@ -487,36 +481,6 @@ def _collapse_kernel(V, F64, frozen, target, agg, max_sweeps, cos2_fold, cos2_tu
                     reasons[4] += 1
                     rtime[i, j] = clock  # refused: the same again until something nearby changes
                     continue
-                if check_tol:
-                    nf = 0
-                    bad = False
-                    for side in range(2):
-                        u = a if side == 0 else b
-                        o = b if side == 0 else a
-                        for r in range(vstart[u], vstart[u] + vcount[u]):
-                            f = refs[r] >> 2
-                            if not falive[f] or F[f, 0] == o or F[f, 1] == o or F[f, 2] == o:
-                                continue
-                            if nf == FAN:
-                                bad = True
-                                break
-                            for jj in range(3):
-                                w = F[f, jj]
-                                fanv[nf, jj] = -1 if w == u else w
-                                for c in range(3):
-                                    fanV[3 * nf + jj, c] = p[c] if w == u else V[w, c]
-                            nf += 1
-                    if not bad:
-                        bad = not _tol_check_jit(a, b, p, fanV, fanv, nf, V, F, falive, refs, vstart, vcount,
-                                                 V0, F0, rptr0, ridx0, head, nxt0, tol2, spacing)
-                    if bad:
-                        # Refused like the others until something nearby changes. (The
-                        # test also reads faces two rings away, so a change there could
-                        # let it pass; retrying on every sweep made the bounded path
-                        # 100x slower on CT bone: 150 s per attempt.)
-                        reasons[6] += 1
-                        rtime[i, j] = clock
-                        continue
                 # Apply: a absorbs b.
                 if used + vcount[a] + vcount[b] > cap:
                     used = _build_refs_jit(F, falive, vstart, vcount, refs)
@@ -710,187 +674,9 @@ def _jit(fn):
     return _COMPILED[fn.__name__]
 
 
-# ----------------------------------------------------------------------------
-# Distances for max_error_mm
-# ----------------------------------------------------------------------------
-
-
-def _cluster_dist2(qx, qy, qz, o, nxt0, rptr0, ridx0, V0, F0, stop2):  # pragma: no cover - compiled
-    """Squared distance from q to the input faces around the input vertices o, nxt0[o], ...
-
-    Stops as soon as one is within ``sqrt(stop2)``.
-    """
-    best = np.inf
-    while o != -1:
-        for r in range(rptr0[o], rptr0[o + 1]):
-            g = ridx0[r]
-            d = _closest_sq_jit(qx, qy, qz, V0, F0[g, 0], F0[g, 1], F0[g, 2])
-            if d < best:
-                best = d
-                if best <= stop2:
-                    return best
-        o = nxt0[o]
-    return best
-
-
-def _tol_check(a, b, p, fanV, fanv, nf, V, F, falive, refs, vstart, vcount,
-               V0, F0, rptr0, ridx0, head, nxt0, tol2, spacing):  # pragma: no cover - compiled
-    """Would collapsing b into a (at p) keep the surface within the tolerance of the input?
-
-    ``fanV[3t:3t+3]`` (``t < nf``) are the corners of the faces around the merged
-    vertex after the collapse (p substituted; ``fanv`` their other vertex ids, -1 at p).
-    Upper bounds only (exact distances to particular faces), so a pass is
-    safe and a refusal may be conservative:
-
-    * input -> output: every input vertex merged into a, b or a vertex of the
-      fan is within ``tol`` of a face around its representative, and so are
-      the centroids and edge midpoints of the input faces around a and b's;
-    * output -> input: lattice points of every new face (no more than
-      ``spacing`` apart, as the final check samples them) are within ``tol``
-      of an input face around the clusters of that face's corners.
-    """
-    # clusters of a and b: their input vertices, and the centroids and edge
-    # midpoints of the input faces around them (long slivers from thick slices
-    # bulge away between their corners), against the fan
-    for side in range(2):
-        o = head[a] if side == 0 else head[b]
-        while o != -1:
-            for r in range(rptr0[o], rptr0[o + 1] + 1):
-                if r == rptr0[o + 1]:
-                    qx, qy, qz = V0[o, 0], V0[o, 1], V0[o, 2]
-                else:
-                    g = ridx0[r]
-                    k0 = 0 if F0[g, 0] == o else (1 if F0[g, 1] == o else 2)
-                    k1 = F0[g, (k0 + 1) % 3]
-                    k2 = F0[g, (k0 + 2) % 3]
-                    # alternate: the centroid, then the midpoint of the edge leaving o
-                    qx = (V0[o, 0] + V0[k1, 0] + V0[k2, 0]) / 3.0
-                    qy = (V0[o, 1] + V0[k1, 1] + V0[k2, 1]) / 3.0
-                    qz = (V0[o, 2] + V0[k1, 2] + V0[k2, 2]) / 3.0
-                for rep_ in range(2):
-                    if rep_ == 1:
-                        if r == rptr0[o + 1]:
-                            break
-                        qx = 0.5 * (V0[o, 0] + V0[k1, 0])
-                        qy = 0.5 * (V0[o, 1] + V0[k1, 1])
-                        qz = 0.5 * (V0[o, 2] + V0[k1, 2])
-                    best = np.inf
-                    for t in range(nf):
-                        d = _closest_sq_jit(qx, qy, qz, fanV, 3 * t, 3 * t + 1, 3 * t + 2)
-                        if d < best:
-                            best = d
-                            if best <= tol2:
-                                break
-                    if best > tol2:
-                        # not near the fan: maybe near the faces around a ring vertex
-                        for t0 in range(nf):
-                            for j0 in range(3):
-                                w = fanv[t0, j0]
-                                if w < 0 or best <= tol2:
-                                    continue
-                                for rr in range(vstart[w], vstart[w] + vcount[w]):
-                                    f = refs[rr] >> 2
-                                    if not falive[f] or F[f, 0] == a or F[f, 1] == a or F[f, 2] == a \
-                                            or F[f, 0] == b or F[f, 1] == b or F[f, 2] == b:
-                                        continue
-                                    d = _closest_sq_jit(qx, qy, qz, V, F[f, 0], F[f, 1], F[f, 2])
-                                    if d < best:
-                                        best = d
-                                        if best <= tol2:
-                                            break
-                    if best > tol2:
-                        return False
-            o = nxt0[o]
-    # clusters of the ring vertices: against their fan faces and their untouched faces
-    for t0 in range(nf):
-        for j0 in range(3):
-            w = fanv[t0, j0]
-            if w < 0:
-                continue
-            seen = False
-            for t1 in range(t0):
-                if fanv[t1, 0] == w or fanv[t1, 1] == w or fanv[t1, 2] == w:
-                    seen = True
-                    break
-            if seen:
-                continue
-            o = head[w]
-            while o != -1:
-                px, py, pz = V0[o, 0], V0[o, 1], V0[o, 2]
-                best = np.inf
-                for t in range(nf):
-                    if fanv[t, 0] != w and fanv[t, 1] != w and fanv[t, 2] != w:
-                        continue
-                    d = _closest_sq_jit(px, py, pz, fanV, 3 * t, 3 * t + 1, 3 * t + 2)
-                    if d < best:
-                        best = d
-                        if best <= tol2:
-                            break
-                if best > tol2:
-                    for r in range(vstart[w], vstart[w] + vcount[w]):
-                        f = refs[r] >> 2
-                        if not falive[f]:
-                            continue
-                        if F[f, 0] == a or F[f, 1] == a or F[f, 2] == a or F[f, 0] == b or F[f, 1] == b or F[f, 2] == b:
-                            continue
-                        d = _closest_sq_jit(px, py, pz, V, F[f, 0], F[f, 1], F[f, 2])
-                        if d < best:
-                            best = d
-                            if best <= tol2:
-                                break
-                if best > tol2:
-                    return False
-                o = nxt0[o]
-    # new faces: lattice points against the input near their corners' clusters
-    for t in range(nf):
-        c0, c1, c2 = 3 * t, 3 * t + 1, 3 * t + 2
-        L = 0.0
-        for j in range(3):
-            k = (j + 1) % 3
-            dx = fanV[3 * t + j, 0] - fanV[3 * t + k, 0]
-            dy = fanV[3 * t + j, 1] - fanV[3 * t + k, 1]
-            dz = fanV[3 * t + j, 2] - fanV[3 * t + k, 2]
-            L = max(L, math.sqrt(dx * dx + dy * dy + dz * dz))
-        m = min(64, max(1, int(math.ceil(L / spacing))))
-        for i in range(m + 1):
-            for jj in range(m + 1 - i):
-                u = i / m
-                w_ = jj / m
-                qx = fanV[c0, 0] + (fanV[c1, 0] - fanV[c0, 0]) * u + (fanV[c2, 0] - fanV[c0, 0]) * w_
-                qy = fanV[c0, 1] + (fanV[c1, 1] - fanV[c0, 1]) * u + (fanV[c2, 1] - fanV[c0, 1]) * w_
-                qz = fanV[c0, 2] + (fanV[c1, 2] - fanV[c0, 2]) * u + (fanV[c2, 2] - fanV[c0, 2]) * w_
-                best = _cluster_dist2_jit(qx, qy, qz, head[a], nxt0, rptr0, ridx0, V0, F0, tol2)
-                if best > tol2:
-                    best = min(best, _cluster_dist2_jit(qx, qy, qz, head[b], nxt0, rptr0, ridx0, V0, F0, tol2))
-                j = 0
-                while best > tol2 and j < 3:
-                    w = fanv[t, j]
-                    if w >= 0:
-                        best = min(best, _cluster_dist2_jit(qx, qy, qz, head[w], nxt0, rptr0, ridx0, V0, F0, tol2))
-                    j += 1
-                if best > tol2:
-                    return False
-        # and the centroid, which the final check samples too
-        qx = (fanV[c0, 0] + fanV[c1, 0] + fanV[c2, 0]) / 3.0
-        qy = (fanV[c0, 1] + fanV[c1, 1] + fanV[c2, 1]) / 3.0
-        qz = (fanV[c0, 2] + fanV[c1, 2] + fanV[c2, 2]) / 3.0
-        best = _cluster_dist2_jit(qx, qy, qz, head[a], nxt0, rptr0, ridx0, V0, F0, tol2)
-        if best > tol2:
-            best = min(best, _cluster_dist2_jit(qx, qy, qz, head[b], nxt0, rptr0, ridx0, V0, F0, tol2))
-        for j in range(3):
-            w = fanv[t, j]
-            if best > tol2 and w >= 0:
-                best = min(best, _cluster_dist2_jit(qx, qy, qz, head[w], nxt0, rptr0, ridx0, V0, F0, tol2))
-        if best > tol2:
-            return False
-    return True
-
-
 #: Compiled helpers. numba resolves globals when it compiles a kernel, so
 #: these are bound (by :func:`_jit`) before any kernel is built.
 _closest_sq_jit = None
-_cluster_dist2_jit = None
-_tol_check_jit = None
 _edge_error_jit = None
 _build_refs_jit = None
 _init_kernel_jit = None
@@ -898,17 +684,15 @@ _ring_topology_jit = None
 
 
 def _bind_helpers():
-    global _closest_sq_jit, _cluster_dist2_jit, _tol_check_jit
-    global _edge_error_jit, _build_refs_jit, _init_kernel_jit, _ring_topology_jit
-    if _tol_check_jit is None:
+    global _closest_sq_jit, _edge_error_jit, _build_refs_jit, _init_kernel_jit, _ring_topology_jit
+    if _edge_error_jit is None:
         from .._numba import numba
 
         # the exact point-to-triangle distance lives in deviation.py (already compiled there)
         from .deviation import _closest_sq
 
         _closest_sq_jit = _closest_sq
-        _cluster_dist2_jit = numba.njit(cache=True)(_cluster_dist2)
-        _tol_check_jit = numba.njit(cache=True)(_tol_check)
+
         _edge_error_jit = numba.njit(cache=True, inline="always")(_edge_error)
         _build_refs_jit = numba.njit(cache=True)(_build_refs)
         _ring_topology_jit = numba.njit(cache=True)(_ring_topology)
@@ -1266,20 +1050,15 @@ def decimate(
         vm[kept] = run.rep
         return vm
 
-    if max_error_mm is None:  # the input's vertex-face lists serve the tolerance checks only
-        rptr0, ridx0 = np.zeros(n0 + 1, np.int64), np.zeros(0, np.int64)
-    else:
-        rptr0, ridx0 = _vertex_face_csr(F0, n0)
-    ref = (V0, F0, rptr0, ridx0)
     err = None
     if max_error_mm is None:
-        run = _run(V0, F0, locked, target, float(aggressiveness), np.inf, 0.0, ref)
+        run = _run(V0, F0, locked, target, float(aggressiveness))
     else:
         # Output samples about one input edge apart (a voxel or so): as dense
         # as the input surface itself.
         spacing = float(np.median(np.linalg.norm(V0[F0[:, 1]] - V0[F0[:, 0]], axis=1)))
-        dev = _Deviation(V0, F0, spacing, rptr0, ridx0)
-        run, err = _bounded_run(V0, F0, locked, target, n_in, float(aggressiveness), float(max_error_mm), ref, dev)
+        dev = _Deviation(V0, F0, spacing, *_vertex_face_csr(F0, n0))
+        run, err = _bounded_run(V0, F0, locked, target, n_in, float(aggressiveness), float(max_error_mm), dev)
         if run is None:
             warnings.insert(0, f"decimation could not stay within {max_error_mm:g} mm; the mesh was left undecimated")
             run, err = _Run.identity(V0, F0, _defects(F0, n0)), 0.0
@@ -1342,7 +1121,7 @@ class _Run:
         return cls(V0, F0, ids, ids, ids, np.full(V0.shape[0], -1, np.int64), ids, defects_in)
 
 
-def _bounded_run(V0, F0, locked, target, n_in, agg, max_error, ref, dev):
+def _bounded_run(V0, F0, locked, target, n_in, agg, max_error, dev):
     """The smallest face count >= ``target`` whose decimation stays within ``max_error``.
 
     The collapse order does not depend on the target (a larger target stops
@@ -1357,7 +1136,7 @@ def _bounded_run(V0, F0, locked, target, n_in, agg, max_error, ref, dev):
     n0 = V0.shape[0]
 
     def attempt(faces):
-        run = _run(V0, F0, locked, faces, agg, np.inf, 0.0, ref)
+        run = _run(V0, F0, locked, faces, agg)
         a_faces, b_faces = _changed_faces(run, F0, n0)
         return run, dev(run.V, run.F, max_error, a_faces, b_faces, run.rep)
 
@@ -1378,7 +1157,7 @@ def _bounded_run(V0, F0, locked, target, n_in, agg, max_error, ref, dev):
     return best
 
 
-def _run(V0, F0, frozen, target, agg, tol, spacing, ref) -> _Run:
+def _run(V0, F0, frozen, target, agg) -> _Run:
     """Run the collapse kernel on copies of the (compacted, centred) input.
 
     ``defects_in`` of the result: the input's edge defects (non-manifold
@@ -1389,19 +1168,18 @@ def _run(V0, F0, frozen, target, agg, tol, spacing, ref) -> _Run:
     head = np.arange(n0, dtype=np.int64)
     tail = head.copy()
     nxt0 = np.full(n0, -1, dtype=np.int64)
-    Vr, Fr, rptr0, ridx0 = ref
     # 1000 times the area below which mcube.topology.degenerate_faces calls a face degenerate
     scale = float(np.ptp(V0, axis=0).max()) if n0 else 1.0
     min_n2 = (1e-9 * scale * scale) ** 2
     falive, reasons, sweeps, counts = _jit(_collapse_kernel)(
         V, F, frozen, int(target), float(agg), MAX_SWEEPS,
         math.cos(math.radians(MAX_FOLD_DEG)) ** 2, math.cos(math.radians(MAX_TURN_DEG)) ** 2, min_n2,
-        float(tol), float(spacing), Vr, Fr, rptr0, ridx0, head, tail, nxt0,
+        head, tail, nxt0,
     )
     d_in = _Defects(*[int(c) for c in counts])
     if reasons[1:].any():
-        log.debug("decimation refusals: locked %d, edge %d, link %d, border %d, turn %d, nan %d, tolerance %d",
-                  *[int(x) for x in reasons])
+        log.debug("decimation refusals: locked %d, edge %d, link %d, border %d, turn %d, nan %d",
+                  *[int(x) for x in reasons[:6]])
     Fk = F[falive]
     used = np.zeros(n0, dtype=bool)
     used[Fk.ravel()] = True
