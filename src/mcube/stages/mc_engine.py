@@ -665,9 +665,12 @@ def _pack_row(row, thr, below, out, tmp):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _pack_slab(slab, thr, below, out, tmp):
-    for q in range(slab.shape[0]):
-        _pack_row(slab[q], thr, below, out[q], tmp)
+def _pack_slab(slab, o1, w1, o2, w2, thr, below, out, tmp):
+    # Row by row as 1-D slices of the C-contiguous slab: numba types those
+    # contiguous (a 2-D window would be 'A' layout, and the comparison loop
+    # in _pack_row would not vectorise: measured 3x slower).
+    for q in range(w1):
+        _pack_row(slab[o1 + q][o2:o2 + w2], thr, below, out[q], tmp)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -700,13 +703,13 @@ def _scan_slab(a8, code, geo, thr, below, pad_word, p, bits, n_r):
     out = bits[p, b:b + w1]
     # One typed view per slab and dtype branch: views cost ~100 ns each.
     if code == 0:
-        _pack_slab(slab[o1:o1 + w1, o2:o2 + w2], np.uint8(thr), below, out, tmp)
+        _pack_slab(slab, o1, w1, o2, w2, np.uint8(thr), below, out, tmp)
     elif code == 1:
-        _pack_slab(slab.view(np.int16)[o1:o1 + w1, o2:o2 + w2], np.int16(thr), below, out, tmp)
+        _pack_slab(slab.view(np.int16), o1, w1, o2, w2, np.int16(thr), below, out, tmp)
     elif code == 2:
-        _pack_slab(slab.view(np.float32)[o1:o1 + w1, o2:o2 + w2], np.float32(thr), below, out, tmp)
+        _pack_slab(slab.view(np.float32), o1, w1, o2, w2, np.float32(thr), below, out, tmp)
     else:
-        _pack_slab(slab.view(np.float64)[o1:o1 + w1, o2:o2 + w2], thr, below, out, tmp)
+        _pack_slab(slab.view(np.float64), o1, w1, o2, w2, thr, below, out, tmp)
     if b:
         for w in range(n_words):
             bits[p, 0, w] = pad_word & _valid(w, n2)
