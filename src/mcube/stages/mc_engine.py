@@ -33,7 +33,7 @@ volume in index space is positive, for both ``inside="above"`` and
 ``inside="below"`` (the latter behaves exactly like negating the data).
 
 numba compiles the kernels once for the four dtypes on first use (about
-20 s; one INFO line says so) and caches them on disk (``cache=True``: next
+25 s; one INFO line says so) and caches them on disk (``cache=True``: next
 to this file when writable, otherwise in numba's per-user cache directory,
 or ``NUMBA_CACHE_DIR``); later processes load them in ~0.05 s, after
 numba's own one-time start-up (~0.2 s, shared by every numba kernel).
@@ -486,6 +486,14 @@ def _passes(a, thr, iso, below, cols, nthreads, flip, xf, geo, pad_inside):
 # row (p, q) come its crossing edges along r, then those toward (p, q+1),
 # then those toward (p+1, q), each by increasing r. Vertices inside cubes
 # follow all edge vertices, again row by row.
+#
+# The per-row and per-voxel helpers are ``inline="always"``: numba compiles
+# each jitted function into its own library and calls across them are real
+# calls (array arguments passed as structs), which LLVM cannot inline. On the
+# 512x512x300 CT-like volume, one thread: count 0.051 -> 0.028 s, fill 0.088
+# -> 0.057 s, scan 0.042 -> 0.036 s, for 8 s more of first-ever compilation
+# (15 -> 23 s). The slab functions and the Lewiner tests stay separate:
+# inlining them too gained nothing more and took 63 s to compile.
 # --------------------------------------------------------------------------
 
 #: Below this many voxels (~100^3) the passes run single-threaded (see ``_run``).
@@ -608,7 +616,7 @@ def _ctz(typingctx, x):
     return types.uint64(types.uint64), codegen
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _valid(w, n_bits):
     """Mask of the bits of word ``w`` that stand for positions < ``n_bits``."""
     lo = w * 64
@@ -619,7 +627,7 @@ def _valid(w, n_bits):
     return (_U1 << np.uint64(n_bits - lo)) - _U1
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _next(words, w):
     """Word ``w`` of the row shifted by one point: bit b is the state at 64 w + b + 1."""
     x = words[w] >> _U1
@@ -633,7 +641,7 @@ def _bit(words, r):
     return np.int64((words[r >> 6] >> np.uint64(r & 63)) & _U1)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _pack_row(row, thr, below, out, tmp):
     """Inside-states of one row, 64 to a word (``tmp``: 64-byte scratch).
 
@@ -664,7 +672,7 @@ def _pack_row(row, thr, below, out, tmp):
         out[w] = word
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _pack_slab(slab, o1, w1, o2, w2, thr, below, out, tmp):
     # Row by row as 1-D slices of the C-contiguous slab: numba types those
     # contiguous (a 2-D window would be 'A' layout, and the comparison loop
@@ -754,7 +762,7 @@ def _load_as(typingctx, arr, offset, ty):
     return sig, codegen
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _read(a8, code, e):
     """Element ``e`` (flat C index) of the volume behind ``a8``, as float64."""
     if code == 0:
@@ -766,7 +774,7 @@ def _read(a8, code, e):
     return _load_as(a8, 8 * e, np.float64)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _at(a8, code, geo, p, q, r):
     """The value at point (p, q, r) of the (virtually padded) grid, as float64.
 
@@ -783,13 +791,13 @@ def _at(a8, code, geo, p, q, r):
     return _read(a8, code, ((geo[0] + i) * geo[7] + geo[1] + j) * geo[8] + geo[2] + k)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _val1(a8, code, geo, p, q, r, iso, sgn):
     """``sgn * (value - iso)`` at point r of row (p, q) (positive = inside)."""
     return sgn * (_at(a8, code, geo, p, q, r) - iso)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _val2(a8, code, geo, p, q, r, iso, sgn):
     """``sgn * (value - iso)`` at points r and r + 1 of row (p, q)."""
     return sgn * (_at(a8, code, geo, p, q, r) - iso), sgn * (_at(a8, code, geo, p, q, r + 1) - iso)
@@ -804,7 +812,7 @@ def _cube_values(a8, code, geo, p, q, r, iso, sgn, vv):
     vv[7], vv[6] = _val2(a8, code, geo, p + 1, q + 1, r, iso, sgn)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _row_idle(p, q, n0, n1, bits, n_r):
     """True when row (p, q) has no work: it and the rows after it are constant and equal."""
     if n_r[p, q] != 0:
@@ -820,7 +828,7 @@ def _row_idle(p, q, n0, n1, bits, n_r):
     return True
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _cut_cubes(s0, s1, s2, s3, w, n2):
     """Bits of the cubes in word w whose 8 corners are not all on one side.
 
@@ -835,7 +843,7 @@ def _cut_cubes(s0, s1, s2, s3, w, n2):
     return (x | xn | (a ^ an)) & _valid(w, n2 - 1)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _cube_index(s0, s1, s2, s3, r):
     """Lewiner's case index of the cube at r (bit n = corner n inside)."""
     return (
@@ -962,7 +970,7 @@ def _inner_vertices(idx, vv, center, split_off, n_split, splits, pos):
     return bad
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _edge_t(v0, v1):
     """Where iso cuts an edge with (iso-shifted) end values v0, v1; NaN if not finite."""
     t = v0 / (v0 - v1)
@@ -971,7 +979,7 @@ def _edge_t(v0, v1):
     return min(max(t, _T_MIN), 1.0 - _T_MIN)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _count_crossings(s0, s1, n2):
     cnt = _U0
     for w in range(s0.shape[0]):
@@ -1034,7 +1042,7 @@ def _count(a8, code, geo, iso, sgn, order, bits, n_r, n_q, n_p, n_t, n_c, tables
         _count_slab(a8, code, geo, iso, sgn, order[ii], bits, n_r, n_q, n_p, n_t, n_c, tables)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _put(verts, k, inv, xf, u):
     """Vertex ``k`` at view coordinates ``u``, mapped through ``xf`` (see ``_fill``).
 
@@ -1048,7 +1056,7 @@ def _put(verts, k, inv, xf, u):
         verts[k, c] = xf[c, 0] * x0 + xf[c, 1] * x1 + xf[c, 2] * x2 + xf[c, 3]
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _edge_vertices(a8, code, geo, p, q, dp, dq, s0, s1, n_bits, iso, sgn, inv, xf, u, verts, k):
     """Write the vertices on the crossing edges from row (p, q) to row (p+dp, q+dq)
     (along r when dp = dq = 0, then ``s1`` is ``s0``), from vertex ``k`` on.
