@@ -123,14 +123,15 @@ def process_mesh(mesh: Mesh, opts: ExtractOptions, *, label_map: bool = False) -
                       "max_error_mm": opts.max_error_mm}
     if iterations <= 0 and decimation is None:
         return Processed(mesh, stages, warnings, reference)
-    prepared = []
+    prepared = None
 
     def prepare_reference():
         # The reference's half of the deviation measurement depends on it
         # alone: prepared on the core that decimation (serial) leaves idle.
+        nonlocal prepared
         from .stages.deviation import prepare_in_background
 
-        prepared.append(prepare_in_background(reference))
+        prepared = prepare_in_background(reference)
 
     from .stages.guard import smooth_and_decimate
 
@@ -139,7 +140,7 @@ def process_mesh(mesh: Mesh, opts: ExtractOptions, *, label_map: bool = False) -
     stages += g.stages
     warnings += g.warnings
     g.check.seconds = round(g.check_seconds, 4)
-    return Processed(g.mesh, stages, warnings, reference, g.check, prepared[0] if prepared else None)
+    return Processed(g.mesh, stages, warnings, reference, g.check, prepared)
 
 
 def mesh_one(target: Target, opts: ExtractOptions, *, release: bool = False) -> Result:

@@ -460,8 +460,8 @@ def _check_pixels(header: SliceHeader) -> None:
         )
 
 
-#: Implicit and explicit VR little endian, explicit big endian: no pydicom needed to know.
-_UNCOMPRESSED = frozenset({"1.2.840.10008.1.2", "1.2.840.10008.1.2.1", "1.2.840.10008.1.2.2"})
+#: The native little-endian syntaxes plus explicit VR big endian: no pydicom needed to know.
+_UNCOMPRESSED = frozenset(_NATIVE_LE) | {"1.2.840.10008.1.2.2"}
 
 
 def _is_truncated(h: SliceHeader) -> bool:

@@ -152,18 +152,11 @@ def prepare_in_background(mesh: Mesh):
     The kernels it runs release the GIL, so this overlaps with the caller's
     work. ``.result()`` re-raises whatever the preparation raised.
     """
-    import threading
-    from concurrent.futures import Future
+    from concurrent.futures import ThreadPoolExecutor
 
-    fut: Future = Future()
-
-    def work():
-        try:
-            fut.set_result(PreparedSurface(mesh))
-        except BaseException as exc:  # handed to the caller's .result()
-            fut.set_exception(exc)
-
-    threading.Thread(target=work, name="mcube-deviation-prepare", daemon=True).start()
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcube-deviation-prepare")
+    fut = pool.submit(PreparedSurface, mesh)
+    pool.shutdown(wait=False)  # the thread ends with this one task
     return fut
 
 
