@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from mcube import warmup
 from mcube.check import check_mesh
 from mcube.model import Mesh, Volume
 from mcube.stages import guard
@@ -48,9 +49,11 @@ def test_undamaged_result_is_checked_once(sphere, monkeypatch):
     import mcube.check as check
 
     real = check.check_mesh
-    monkeypatch.setattr(check, "check_mesh", lambda m, **kw: calls.append(1) or real(m, **kw))
+    monkeypatch.setattr(check, "check_mesh", lambda m, **kw: calls.append(m.n_faces) or real(m, **kw))
     g = guard.smooth_and_decimate(sphere, smooth_iterations=10, decimation={"reduction": 0.5})
-    assert g.check.print_ready and g.rounds == 0 and len(calls) == 1
+    # (the kernel warm-up checks a 16-face solid during the decimation: not a check of this mesh)
+    ours = [n for n in calls if n != warmup.tiny_solid().n_faces]
+    assert g.check.print_ready and g.rounds == 0 and ours == [g.mesh.n_faces]
     assert g.mesh.n_faces == pytest.approx(0.5 * sphere.n_faces, rel=0.02)
     rec = {s["name"]: s for s in g.stages}
     assert rec["smooth"]["vertices_restored"] == 0 and rec["decimate"]["faces"] == g.mesh.n_faces
@@ -66,6 +69,8 @@ def test_decimation_damage_is_undone_in_place(sphere, monkeypatch):
 
     def flaky(mesh, frozen=None, **kw):
         res = real(mesh, frozen=frozen, **kw)
+        if mesh.n_faces == warmup.tiny_solid().n_faces:
+            return res  # the kernel warm-up's
         seen.append(None if frozen is None else int(frozen.sum()))
         v = res.mesh.vertices.copy()
         v[int(np.argmax(v[:, 2]))] = (0.0, 0.0, -25.0)
@@ -79,6 +84,26 @@ def test_decimation_damage_is_undone_in_place(sphere, monkeypatch):
     # only a patch came back undecimated: the reduction stays within 1 % of the target
     assert g.mesh.n_faces <= 0.5 * sphere.n_faces * 1.01 + 2
     assert g.mesh.vertices[:, 2].min() > -16.0  # nothing left beyond the south pole
+
+
+def test_smoothing_damage_under_decimation_goes_back_in_one_round(sphere, monkeypatch):
+    """A crossing the smoothing made survives decimation: undoing collapses
+    (vertices back at their smoothed positions) cannot remove it, so the
+    guard recognises it in the smoothed surface and puts the input back at once."""
+    import mcube.stages.smooth as smooth
+
+    top = _pushed_through(sphere)[1]
+    monkeypatch.setattr(smooth, "taubin", lambda mesh, n, pass_band=0.1: _pushed_through(mesh)[0])
+    # around both sides of the damage (the guard's region holds both faces of a crossing pair)
+    region = sphere.vertices[:, 2] < -14.0
+    region[top] = True
+    found = guard._smoothing_crossings(_pushed_through(sphere)[0], region)
+    assert found[top] and found.sum() < 0.02 * sphere.n_vertices
+    g = guard.smooth_and_decimate(sphere, smooth_iterations=5, decimation={"reduction": 0.5})
+    assert g.check.print_ready and check_mesh(g.mesh).print_ready
+    assert g.rounds == 1
+    assert g.mesh.vertices[:, 2].min() > -16.0  # nothing left beyond the south pole
+    assert g.mesh.n_faces <= 0.5 * sphere.n_faces * 1.01 + 2
 
 
 def test_splice_undoes_collapses_exactly():

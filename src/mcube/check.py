@@ -26,6 +26,7 @@ import numpy as np
 from ._numba import njit, prange
 
 from .model import Mesh
+from .topology import finite_rows
 
 
 @dataclass
@@ -131,7 +132,7 @@ def _check(mesh: Mesh, intersections: bool, locate: bool = False, changed=None, 
     res.welded_vertices = int(np.count_nonzero(canon != np.arange(nv)))
     if res.welded_vertices:
         f = canon[f]
-    finite = np.all(np.isfinite(v), axis=1)
+    finite = finite_rows(v)
     res.nonfinite_vertices = int(nv - finite.sum())
     if res.nonfinite_vertices:
         probs.append(f"{_plural(res.nonfinite_vertices, 'vertex', 'vertices')} with non-finite coordinates")

@@ -136,7 +136,8 @@ def process_mesh(mesh: Mesh, opts: ExtractOptions, *, label_map: bool = False) -
     from .stages.guard import smooth_and_decimate
 
     g = smooth_and_decimate(mesh, smooth_iterations=iterations, pass_band=opts.pass_band, decimation=decimation,
-                            while_decimating=prepare_reference if opts.deviation else None)
+                            while_decimating=prepare_reference if opts.deviation else None,
+                            warm_deviation=opts.deviation)
     stages += g.stages
     warnings += g.warnings
     g.check.seconds = round(g.check_seconds, 4)

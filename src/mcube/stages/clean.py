@@ -19,7 +19,7 @@ import numpy as np
 
 from ..errors import UsageError
 from ..model import Mesh
-from ..topology import face_components
+from ..topology import face_components, largest_span
 
 log = logging.getLogger("mcube")
 
@@ -295,7 +295,7 @@ def drop_degenerate(mesh: Mesh, *, rel_eps: float = 1e-12) -> Mesh:
     V, F = mesh.vertices, mesh.faces.copy()
     if F.size == 0:
         return mesh
-    scale = float(np.ptp(V, axis=0).max()) or 1.0
+    scale = largest_span(V) or 1.0
     eps = rel_eps * scale
     F = _merge_zero_edges(V, F, eps)
     F = F[_distinct(F)]

@@ -52,6 +52,7 @@ import numpy as np
 
 from ..errors import UsageError
 from ..model import Mesh
+from ..topology import all_corners, largest_span
 
 log = logging.getLogger("mcube")
 
@@ -1169,7 +1170,7 @@ def _run(V0, F0, frozen, target, agg) -> _Run:
     tail = head.copy()
     nxt0 = np.full(n0, -1, dtype=np.int64)
     # 1000 times the area below which mcube.topology.degenerate_faces calls a face degenerate
-    scale = float(np.ptp(V0, axis=0).max()) if n0 else 1.0
+    scale = largest_span(V0) if n0 else 1.0
     min_n2 = (1e-9 * scale * scale) ** 2
     falive, reasons, sweeps, counts = _jit(_collapse_kernel)(
         V, F, frozen, int(target), float(agg), MAX_SWEEPS,
@@ -1229,8 +1230,8 @@ def _changed_faces(run: _Run, F0, n0):
     single = run.head == run.tail  # vertices that absorbed nothing
     untouched = np.zeros(n0, dtype=bool)
     untouched[run.oid[single]] = True
-    a_faces = ~untouched[F0].all(axis=1)
-    b_faces = ~single[run.F].all(axis=1)
+    a_faces = ~all_corners(untouched, F0)
+    b_faces = ~all_corners(single, run.F)
     return a_faces, b_faces
 
 

@@ -68,6 +68,7 @@ import numpy as np
 from .._numba import njit, prange
 
 from ..model import Mesh
+from ..topology import all_corners, finite_rows
 
 #: A query whose search range spans more grid cells than this goes to the BVH.
 _MAX_CELLS = 512
@@ -259,9 +260,9 @@ class _Grid:
 
 def _finite(mesh: Mesh):
     v, f = mesh.vertices, mesh.faces
-    ok = np.all(np.isfinite(v), axis=1)
+    ok = finite_rows(v)
     if not ok.all():
-        f = f[np.all(ok[f], axis=1)]
+        f = f[all_corners(ok, f)]
         if f.size == 0:
             raise ValueError("mesh has no face with finite coordinates")
     return np.ascontiguousarray(v, dtype=np.float64), np.ascontiguousarray(f, dtype=np.int64)

@@ -21,14 +21,17 @@ Checking after every stage costs a full self-intersection test each time, so
    only the new faces for intersections (``check_mesh(changed=...)``). A
    vertex comes back first at its smoothed position (most crossings are the
    decimation's), and if the damage persists, where the input had it; the
-   region grows each round.
+   region grows each round. Crossings that the smoothed surface already has
+   around the defects (a self-intersection test of those few faces) go
+   straight back to the input: no undone collapse can remove them.
 
 Measured on the pancreas bone at 50 %: 22 crossing pairs after decimation,
-two rounds, 10 451 of 424 k vertices put back (the specks, mostly), 424 012
-faces for a target of 423 871; the repair costs 0.3 s where re-decimating
-with the region frozen cost 1.8 s. At 90 % (247 crossings) seven rounds
-reach a print-ready 85.7 %, where re-decimation never converged and the
-guard fell back to the undecimated surface.
+17 of them the smoothing's; one round, 10 451 of 424 k vertices put back
+(the specks, mostly), 424 012 faces for a target of 423 871. Recognising
+the smoothing's crossings saved the second round (0.2 s); splicing costs
+0.04 s where re-decimating with the region frozen cost 1.8 s. At 90 % (247
+crossings) seven rounds reach a print-ready 85.7 %, where re-decimation
+never converged and the guard fell back to the undecimated surface.
 
 When splicing misses the face target by more than 1 %, the decimation is run
 once more with the repaired region frozen, and kept if it checks clean. When
@@ -45,6 +48,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..model import Mesh
+from ..topology import any_corner
 
 log = logging.getLogger("mcube")
 
@@ -113,11 +117,32 @@ def bad_faces(mesh: Mesh, chk, source: Mesh, vertex_map: np.ndarray | None, shel
     return bad
 
 
+def _smoothing_crossings(smoothed: Mesh, region: np.ndarray) -> np.ndarray:
+    """Vertices of ``smoothed`` faces near ``region`` that already cross each other (bool per vertex).
+
+    Many crossings after decimation are the smoothing's (thin bone, two
+    sheets pulled through each other) that decimation only moved: undoing
+    collapses cannot remove them. Only the faces around the defects are
+    tested, so this costs milliseconds.
+    """
+    from ..selfintersect import self_intersections
+
+    near = _grow(region, smoothed.faces, 1)
+    sub = smoothed.faces[any_corner(near, smoothed.faces)]
+    found = np.zeros(smoothed.n_vertices, dtype=bool)
+    if len(sub) < 2:
+        return found
+    ids, local = np.unique(sub, return_inverse=True)
+    pairs = self_intersections(smoothed.vertices[ids], local.reshape(-1, 3))
+    found[ids[local.reshape(-1, 3)[pairs.ravel()].ravel()]] = True
+    return found
+
+
 def _grow(region: np.ndarray, faces: np.ndarray, rings: int) -> np.ndarray:
     """Add ``rings`` rings of neighbouring vertices (through shared faces)."""
     region = region.copy()
     for _ in range(rings):
-        touching = region[faces].any(axis=1)
+        touching = any_corner(region, faces)
         region[faces[touching].ravel()] = True
     return region
 
@@ -160,13 +185,13 @@ def splice(source: Mesh, out: Mesh, vertex_map: np.ndarray, region: np.ndarray, 
         n_split = int(split.sum())
         vm = vertex_map.copy()
         vm[split] = nvo + np.arange(n_split)
-        keep = ~gone[out.faces].any(axis=1)
-        Fn = vm[source.faces[split[source.faces].any(axis=1)]]
+        keep = ~any_corner(gone, out.faces)
+        Fn = vm[source.faces[any_corner(split, source.faces)]]
         Fn = Fn[(Fn[:, 0] != Fn[:, 1]) & (Fn[:, 1] != Fn[:, 2]) & (Fn[:, 0] != Fn[:, 2])]
         # the patch's directed edges: its new faces and the kept faces around them
         near = np.zeros(nvo + n_split, dtype=bool)
         near[Fn.ravel()] = True
-        ring = out.faces[keep & near[out.faces].any(axis=1)]
+        ring = out.faces[keep & any_corner(near, out.faces)]
         P = np.concatenate([Fn, ring])
         e = np.stack([P.ravel(), np.roll(P, -1, axis=1).ravel()], axis=1)
         key = e[:, 0] * np.int64(nvo + n_split) + e[:, 1]
@@ -202,7 +227,7 @@ def splice(source: Mesh, out: Mesh, vertex_map: np.ndarray, region: np.ndarray, 
 def _moved(smoothed: Mesh, out: Mesh, region: np.ndarray) -> _Splice:
     """No decimation: the same mesh with ``region`` at its ``smoothed`` (put-back) positions."""
     mesh = out.copy_with(vertices=smoothed.vertices)
-    changed = region[out.faces].any(axis=1)
+    changed = any_corner(region, out.faces)
     kept = np.where(changed, -1, np.arange(out.n_faces))
     return _Splice(mesh, np.arange(out.n_vertices), changed, kept, region.copy())
 
@@ -230,7 +255,7 @@ def _stage(name: str, seconds: float, mesh: Mesh, **extra) -> dict:
 
 def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: float = 0.1,
                         decimation: dict | None = None, max_rounds: int = MAX_ROUNDS,
-                        while_decimating=None) -> Guarded:
+                        while_decimating=None, warm_deviation: bool = False) -> Guarded:
     """Taubin-smooth and decimate ``mesh``, then verify and repair locally.
 
     Parameters
@@ -249,6 +274,10 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
     while_decimating : callable, optional
         Called once, right before the decimation starts: decimation runs on
         one core, so a caller can start background work on the other then.
+    warm_deviation : bool
+        Also load the deviation's kernels during the decimation (the caller
+        measures it next); the check's are always loaded then
+        (:mod:`mcube.warmup`).
 
     Returns
     -------
@@ -285,6 +314,7 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
 
     dec_warnings: list[str] = []
     target = None
+    warm = None
 
     def timed(key, fn, *a, **kw):
         t0 = time.perf_counter()
@@ -294,7 +324,7 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
 
     def run(frozen):
         """Decimate the (partly restored) smoothed surface from scratch and check it in full."""
-        nonlocal dec_warnings, target
+        nonlocal dec_warnings, target, warm
         if decimation is None:
             out, vmap = smoothed, None
         else:
@@ -302,9 +332,22 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
 
             res = timed("decimate", decimate, smoothed, frozen=frozen if frozen.any() else None, **decimation)
             out, vmap, dec_warnings, target = res.mesh, res.vertex_map, list(res.warnings), res.target_faces
+        if warm is not None:  # before any parallel kernel of ours (see mcube.warmup)
+            timed("decimate", warm.result)
+            warm = None
         return out, vmap, timed("check", check_mesh, out, locate=True)
 
-    if while_decimating is not None:
+    if decimation is not None:
+        # The collapse kernel runs on one core without the GIL: load the
+        # check's (and deviation's) compiled kernels meanwhile, once the
+        # decimation's own are in (numba loads one kernel at a time).
+        from .. import warmup
+
+        warmup.load_decimation_kernels()
+        if while_decimating is not None:
+            while_decimating()
+        warm = warmup.start(deviation=warm_deviation)
+    elif while_decimating is not None:
         while_decimating()
     out, vmap, chk = run(level > 0)
     rounds = 0
@@ -324,8 +367,13 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
         # undecimated but smoothed (most crossings are the decimation's, and
         # such a patch fits its smoothed neighbours), one that already was
         # goes back to the input. Without decimation there is only the input.
+        # A crossing already in the smoothed surface is the smoothing's:
+        # undoing collapses cannot help there, so it goes to the input now.
         t0 = time.perf_counter()
-        level[region & ((level >= 1) | (decimation is None))] = 2
+        escalate = (level >= 1) | (decimation is None)
+        if vmap is not None and chk.self_intersections:
+            escalate |= _grow(_smoothing_crossings(smoothed, region), mesh.faces, 1 + (rounds - 1) // 2)
+        level[region & escalate] = 2
         smoothed = _put_back(smoothed, mesh, level)
         # Undo the collapses there in place: no second decimation, and the
         # check only searches the new faces for intersections.

@@ -20,11 +20,41 @@ def _unit(v: np.ndarray) -> np.ndarray:
 
 def mesh_normals(mesh: Mesh) -> np.ndarray:
     """Area-weighted average of incident face normals (outward for outward winding)."""
-    v, f = mesh.vertices, mesh.faces
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # length = 2 * area
-    idx = f.ravel()
-    out = np.stack([np.bincount(idx, weights=np.repeat(fn[:, c], 3), minlength=len(v)) for c in range(3)], 1)
-    return _unit(out)
+    v = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
+    f = np.ascontiguousarray(mesh.faces, dtype=np.int64)
+    return _unit(_area_weighted_kernel()(v, f))
+
+
+_KERNEL = None
+
+
+def _area_weighted_kernel():
+    # One compiled pass (numpy's cross product and three bincounts over
+    # repeated weights took 62 ms on 424 k faces); the sums run in face order,
+    # as bincount's did.
+    global _KERNEL
+    if _KERNEL is None:
+        from .._numba import njit
+
+        @njit(cache=True, nogil=True)
+        def area_weighted(V, F):  # pragma: no cover - compiled
+            out = np.zeros((V.shape[0], 3))
+            for t in range(F.shape[0]):
+                a, b, c = F[t, 0], F[t, 1], F[t, 2]
+                ux, uy, uz = V[b, 0] - V[a, 0], V[b, 1] - V[a, 1], V[b, 2] - V[a, 2]
+                wx, wy, wz = V[c, 0] - V[a, 0], V[c, 1] - V[a, 1], V[c, 2] - V[a, 2]
+                nx = uy * wz - uz * wy  # length = 2 * area
+                ny = uz * wx - ux * wz
+                nz = ux * wy - uy * wx
+                for q in range(3):
+                    i = F[t, q]
+                    out[i, 0] += nx
+                    out[i, 1] += ny
+                    out[i, 2] += nz
+            return out
+
+        _KERNEL = area_weighted
+    return _KERNEL
 
 
 def gradient_normals(mesh: Mesh, volume: Volume, *, inside: str = "above", margin: int = 2) -> np.ndarray:

@@ -1,0 +1,93 @@
+"""Load compiled kernels ahead of their first use, on the core decimation leaves idle.
+
+numba loads a cached kernel on its first call in each process: 4-13 ms per
+kernel, about 0.13 s for the twenty that the print-readiness check and the
+deviation's query side need. The guarded stages only reach them after
+decimation, whose collapse kernel runs on one core with the GIL released.
+So :func:`start` loads them in a thread while decimation runs, by checking
+and measuring a tiny solid through the same code paths (the same argument
+types, so the same compiled versions).
+
+The caller must :meth:`Future.result` the returned future before it calls
+a parallel kernel itself: some threading layers (numba's ``workqueue``) do
+not allow two threads to launch parallel kernels at the same time. Nothing
+here can fail the pipeline; an error only means the loads happen later.
+"""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from .model import Mesh
+
+log = logging.getLogger("mcube")
+
+#: What this process has loaded already (a batch worker meshes many structures).
+_LOADED: set[str] = set()
+
+
+def _octahedron(r: float, outward: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    v = np.array([[r, 0, 0], [-r, 0, 0], [0, r, 0], [0, -r, 0], [0, 0, r], [0, 0, -r]], dtype=np.float64)
+    f = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]],
+                 dtype=np.int64)
+    return v, (f if outward else f[:, ::-1].copy())
+
+
+def tiny_solid() -> Mesh:
+    """An octahedron with an octahedral cavity: two shells, one inward-facing (the cavity path of the check)."""
+    v0, f0 = _octahedron(2.0)
+    v1, f1 = _octahedron(1.0, outward=False)
+    return Mesh(np.concatenate([v0, v1]), np.concatenate([f0, f1 + len(v0)]))
+
+
+def load_decimation_kernels() -> None:
+    """Decimate :func:`tiny_solid` (in the caller's thread): its kernels are then
+    loaded before :func:`start` competes for numba's compiler lock."""
+    if "decimation" in _LOADED:
+        return
+    from .stages.decimate import decimate
+
+    decimate(tiny_solid(), reduction=0.5)
+    _LOADED.add("decimation")
+
+
+def load_mesh_kernels(deviation: bool = True) -> None:
+    """Run the check (full and incremental) and the deviation once on :func:`tiny_solid`."""
+    from .check import check_mesh
+
+    solid = tiny_solid()
+    first = check_mesh(solid, locate=True)
+    changed = np.zeros(solid.n_faces, dtype=bool)
+    changed[0] = True
+    check_mesh(solid, locate=True, changed=changed, known_pairs=first.intersecting_pairs)
+    if deviation:
+        from .stages.deviation import surface_deviation
+
+        surface_deviation(solid, solid.copy_with(vertices=solid.vertices * 1.01))
+
+
+def _quietly(deviation: bool) -> None:
+    try:
+        load_mesh_kernels(deviation)
+    except Exception as exc:  # only a missed head start; the real calls report real errors
+        log.debug("kernel warm-up failed: %s", exc)
+        return
+    _LOADED.update(("mesh", "deviation") if deviation else ("mesh",))
+
+
+def start(deviation: bool = True):
+    """:func:`load_mesh_kernels` in a thread; returns a Future (never raises).
+
+    Once they are loaded in this process, the future returned is already done.
+    """
+    from concurrent.futures import Future, ThreadPoolExecutor
+
+    if "mesh" in _LOADED and ("deviation" in _LOADED or not deviation):
+        done: Future = Future()
+        done.set_result(None)
+        return done
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcube-warm-up")
+    fut = pool.submit(_quietly, deviation)
+    pool.shutdown(wait=False)
+    return fut
