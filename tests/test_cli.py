@@ -115,6 +115,16 @@ def test_intensity_without_iso_is_a_usage_error(tmp_path):
     assert res.returncode == 2 and "--iso" in res.stderr
 
 
+@pytest.mark.parametrize("args", [("extract", "x.nii", "--bogus"), ("--version",), ("extract",),
+                                  ("extract", "x.nii", "--iso", "abc")])
+def test_command_line_mistakes_are_usage_errors(args):
+    """Unknown options, missing arguments and bad values: exit 2 with click's usage message.
+    (Typer 0.2x raises its own copy of click's exceptions; they once came out as exit 70.)"""
+    res = run(*args)
+    assert res.returncode == 2, res.stderr
+    assert "Error:" in res.stderr and "Traceback" not in res.stderr and "internal error" not in res.stderr
+
+
 def test_debug_shows_traceback(tmp_path):
     res = run("--debug", "extract", tmp_path / "nope.nii", "--iso", "1", "-o", tmp_path / "x.stl")
     assert res.returncode != 0 and "Traceback" in res.stderr

@@ -337,11 +337,51 @@ def _on_sigterm(signum, frame):
 
 
 def main(argv: list[str] | None = None) -> None:
-    import click
+    """The ``mcube`` console command; exits with a documented code (README "Exit codes").
 
+    Run as the process's entry point (``argv`` not given), it ends with
+    ``os._exit`` once its outputs are closed and its streams flushed: the
+    interpreter's own teardown of numba's and LLVM's compiled modules took
+    0.19 s after every command (measured on ``mcube extract`` of the pancreas
+    CT, 3.5 s in all), and there is nothing left for it to do. Called with an
+    ``argv`` list (tests, other Python code) it raises ``SystemExit`` as usual.
+    """
+    code = _main(sys.argv[1:] if argv is None else argv)
+    if argv is None and _nothing_left_running():
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):  # closed or broken pipe: nothing more to say
+                pass
+        logging.shutdown()
+        os._exit(code)
+    sys.exit(code)
+
+
+def _nothing_left_running() -> bool:
+    """No other non-daemon Python thread is alive (its work would be cut short)."""
+    import threading
+
+    me = threading.current_thread()
+    return all(t is me or t.daemon or not t.is_alive() for t in threading.enumerate())
+
+
+def _usage_errors() -> tuple[type, type]:
+    """(ClickException, Abort) as raised by this Typer's parser.
+
+    Typer 0.2x parses with its own copy of click (``typer._click``), whose
+    exceptions are not the installed click's: catching ``click.ClickException``
+    turned every mistyped option into an "internal error" (exit 70). Taken from
+    Typer's public classes, so this holds with and without the copy.
+    """
+    usage = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException")
+    aborts = tuple({typer.Abort} | {c for c in typer.Abort.__mro__ if c.__name__ == "Abort"})
+    return usage, aborts
+
+
+def _main(argv: list[str]) -> int:
     from .errors import McubeError
 
-    argv = sys.argv[1:] if argv is None else argv
     debug = "--debug" in argv
     if not debug:
         import warnings
@@ -355,34 +395,35 @@ def main(argv: list[str] | None = None) -> None:
     except ValueError:  # not in the main thread (tests calling main())
         pass
     cmd = typer.main.get_command(app)
+    usage_error, aborts = _usage_errors()
     try:
         code = cmd.main(args=argv, prog_name="mcube", standalone_mode=False)
     except McubeError as exc:
         if debug:
             raise
         sys.stderr.write(f"mcube: error: {' '.join(str(exc).splitlines())}\n")  # one line, always
-        sys.exit(exc.exit_code)
-    except click.ClickException as exc:
+        return exc.exit_code
+    except usage_error as exc:
         exc.show()
-        sys.exit(2)
-    except (KeyboardInterrupt, click.exceptions.Abort):
+        return exc.exit_code
+    except (KeyboardInterrupt, *aborts):
         from .io.atomic import remove_partial_outputs
 
         remove_partial_outputs()
         sys.stderr.write("mcube: interrupted; partial outputs removed\n")
-        sys.exit(130)
+        return 130
     except MemoryError:
         if debug:
             raise
         sys.stderr.write("mcube: error: out of memory; try a smaller input, --labels subsets, or a machine with more RAM\n")
-        sys.exit(8)
+        return 8
     except Exception as exc:  # a bug: say so, briefly
         if debug:
             raise
         from .errors import bug_summary
 
         sys.stderr.write(f"mcube: internal error: {bug_summary(exc)} (a bug; rerun with --debug for the traceback)\n")
-        sys.exit(70)
+        return 70
     if code == 130:
         # Typer (>= 0.16) turns KeyboardInterrupt - so also our SIGTERM - into a
         # returned 130 instead of raising it: say so, as for the raised case.
@@ -390,4 +431,4 @@ def main(argv: list[str] | None = None) -> None:
 
         remove_partial_outputs()
         sys.stderr.write("mcube: interrupted; partial outputs removed\n")
-    sys.exit(code if isinstance(code, int) else 0)
+    return code if isinstance(code, int) else 0
