@@ -257,5 +257,10 @@ def test_prepared_reference_gives_the_same_figures():
     plain = deviation_details(a, b)
     ahead = deviation_details(a, b, prepared_b=PreparedSurface(b))
     threaded = deviation_details(a, b, prepared_b=prepare_in_background(b).result())
-    assert plain == ahead == threaded
+    both = deviation_details(a, b, prepared_a=prepare_in_background(a).result(), prepared_b=PreparedSurface(b))
+    assert plain == ahead == threaded == both
+    # a preparation made for another sample budget still gives that budget's spacing
+    small = deviation_details(a, b, max_samples=2000)
+    assert deviation_details(a, b, max_samples=2000, prepared_a=PreparedSurface(a)) == small
+    assert small.covering_radius_mm > plain.covering_radius_mm
     assert plain.max_mm == pytest.approx(0.2, rel=0.15)

@@ -62,6 +62,7 @@ silenced while reading, as they can quote header values.
 from __future__ import annotations
 
 import os
+import statistics
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -272,7 +273,7 @@ def _plan(frames: list[_Frame], irregular: str, n_corrupt: int) -> _Plan:
     depths = np.array([s[0].depth for s in slots])
     pos = np.array([s[0].position for s in slots])
     steps = np.diff(depths)
-    median = float(np.median(steps))
+    median = float(statistics.median(steps.tolist()))  # np.median imports numpy.ma (10 ms)
     bad = np.flatnonzero(np.abs(steps - median) > SPACING_REL_TOL * median)
 
     # Origins must lie on a line (tilted or not): residual from the end-to-end chord.

@@ -235,12 +235,14 @@ def replace_nonfinite(data: np.ndarray, warnings: list[str]) -> np.ndarray:
 def available_memory() -> int | None:
     """Bytes of memory a new allocation can get: psutil's "available", capped by
     a cgroup v2 limit when one is set (containers); None when unknown."""
-    try:
-        import psutil
+    avail = _meminfo_available()
+    if avail is None:
+        try:
+            import psutil
 
-        avail = int(psutil.virtual_memory().available)
-    except Exception:  # noqa: BLE001 - no psutil or no /proc: skip the check
-        return None
+            avail = int(psutil.virtual_memory().available)
+        except Exception:  # noqa: BLE001 - no psutil or no /proc: skip the check
+            return None
     try:
         limit = Path("/sys/fs/cgroup/memory.max").read_text().strip()
         used = Path("/sys/fs/cgroup/memory.current").read_text().strip()
@@ -249,6 +251,18 @@ def available_memory() -> int | None:
     except OSError:
         pass
     return avail
+
+
+def _meminfo_available() -> int | None:
+    """Linux's MemAvailable (what psutil reports there, without its 9 ms import)."""
+    try:
+        with open("/proc/meminfo", "rb") as fh:
+            for line in fh:
+                if line.startswith(b"MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
 
 
 def check_memory(shape: Sequence[int], itemsize: int, what: str) -> None:

@@ -102,8 +102,8 @@ class Deviation:
 
 
 def surface_deviation(mesh_a: Mesh, mesh_b: Mesh, *, samples_per_mm2: float | None = None,
-                      max_samples: int = 500_000, prepared_b: "PreparedSurface | None" = None
-                      ) -> tuple[float, float]:
+                      max_samples: int = 500_000, prepared_a: "PreparedSurface | None" = None,
+                      prepared_b: "PreparedSurface | None" = None) -> tuple[float, float]:
     """Two-sided (Hausdorff-style) deviation between two surfaces.
 
     Parameters
@@ -116,8 +116,9 @@ def surface_deviation(mesh_a: Mesh, mesh_b: Mesh, *, samples_per_mm2: float | No
     max_samples : int
         Cap on lattice samples per side (vertices come on top); the spacing
         widens to respect it.
-    prepared_b : PreparedSurface, optional
-        ``mesh_b`` prepared ahead (:func:`prepare_in_background`); same result.
+    prepared_a, prepared_b : PreparedSurface, optional
+        ``mesh_a`` / ``mesh_b`` prepared ahead (:func:`prepare_in_background`);
+        same result.
 
     Returns
     -------
@@ -128,7 +129,7 @@ def surface_deviation(mesh_a: Mesh, mesh_b: Mesh, *, samples_per_mm2: float | No
         Mean of the two area-weighted one-sided mean distances.
     """
     d = deviation_details(mesh_a, mesh_b, samples_per_mm2=samples_per_mm2, max_samples=max_samples,
-                          prepared_b=prepared_b)
+                          prepared_a=prepared_a, prepared_b=prepared_b)
     return d.max_mm, d.mean_mm
 
 
@@ -139,12 +140,21 @@ class PreparedSurface:
     reference surface on the idle core while decimation (one core) runs.
     """
 
-    def __init__(self, mesh: Mesh):
+    def __init__(self, mesh: Mesh, max_samples: int = 500_000):
         if mesh.is_empty:
             raise ValueError("surface deviation needs two non-empty meshes")
         self.v, self.f = _spatial_order(*_finite(mesh))
         self.longest, self.first_edge, self.area = _face_stats(self.v, self.f)
         self.grid = _Grid(self.v, self.f, self.longest)
+        self.median_edge = _median(self.first_edge)
+        self.max_samples = max_samples
+        self.budget_spacing = _spacing_for_budget(self.longest, max_samples)
+
+    def spacing_for(self, max_samples: int) -> float:
+        """The smallest lattice spacing that keeps this side within ``max_samples``."""
+        if max_samples == self.max_samples:
+            return self.budget_spacing
+        return _spacing_for_budget(self.longest, max_samples)
 
 
 def prepare_in_background(mesh: Mesh):
@@ -162,19 +172,20 @@ def prepare_in_background(mesh: Mesh):
 
 
 def deviation_details(mesh_a: Mesh, mesh_b: Mesh, *, samples_per_mm2: float | None = None,
-                      max_samples: int = 500_000, prepared_b: PreparedSurface | None = None) -> Deviation:
+                      max_samples: int = 500_000, prepared_a: PreparedSurface | None = None,
+                      prepared_b: PreparedSurface | None = None) -> Deviation:
     """:func:`surface_deviation` with both directions and the sampling bound."""
     if mesh_a.is_empty or mesh_b.is_empty:
         raise ValueError("surface deviation needs two non-empty meshes")
     if samples_per_mm2 is not None and not samples_per_mm2 > 0:
         raise ValueError(f"samples_per_mm2 must be positive, got {samples_per_mm2}")
-    a = PreparedSurface(mesh_a)
-    b = prepared_b if prepared_b is not None else PreparedSurface(mesh_b)
+    a = prepared_a if prepared_a is not None else PreparedSurface(mesh_a, max_samples)
+    b = prepared_b if prepared_b is not None else PreparedSurface(mesh_b, max_samples)
     if samples_per_mm2 is not None:
         h = 1.0 / np.sqrt(samples_per_mm2)
     else:
-        h = 0.5 * min(_median(a.first_edge), _median(b.first_edge))
-    h = max(h, _spacing_for_budget(a.longest, max_samples), _spacing_for_budget(b.longest, max_samples))
+        h = 0.5 * min(a.median_edge, b.median_edge)
+    h = max(h, a.spacing_for(max_samples), b.spacing_for(max_samples))
     max_ab, mean_ab, n_ab = _one_sided(a.v, a.f, a.longest, a.area, b.grid, h)
     max_ba, mean_ba, n_ba = _one_sided(b.v, b.f, b.longest, b.area, a.grid, h)
     return Deviation(
