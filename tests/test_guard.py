@@ -165,3 +165,33 @@ def test_input_defects_are_not_chased(sphere):
     g = guard.smooth_and_decimate(holed, smooth_iterations=3, decimation=None)
     assert not g.check.print_ready and g.rounds == 0
     assert any("open edge" in p for p in g.check.problems)
+
+
+def test_a_larger_redecimation_is_not_kept(sphere, monkeypatch):
+    """When splicing misses the face target, the guard decimates again with the
+    repaired region frozen; a result that comes out larger than the spliced
+    mesh (most of the surface frozen) must not replace it, sound or not."""
+    import mcube.stages.decimate as dec
+
+    real = dec.decimate
+    calls = []
+
+    def flaky(mesh, frozen=None, **kw):
+        if mesh.n_faces == warmup.tiny_solid().n_faces:
+            return real(mesh, frozen=frozen, **kw)
+        calls.append(frozen is not None)
+        if frozen is not None:  # the second attempt: nothing collapses
+            return real(mesh, frozen=frozen, reduction=0.0)
+        res = real(mesh, frozen=frozen, **kw)
+        v = res.mesh.vertices.copy()
+        top = np.argsort(v[:, 2])[-12:]
+        v[top, 2] -= 40.0  # a cap pushed through the far wall: a big patch to splice
+        res.mesh = res.mesh.copy_with(vertices=v)
+        return res
+
+    monkeypatch.setattr(dec, "decimate", flaky)
+    g = guard.smooth_and_decimate(sphere, smooth_iterations=0, decimation={"reduction": 0.5})
+    assert calls[:2] == [False, True]  # decimated, spliced, then decimated again
+    assert g.check.print_ready and check_mesh(g.mesh).print_ready
+    assert g.mesh.n_faces < sphere.n_faces  # the spliced mesh, not the undecimated retry
+    assert any("reduction" in w for w in g.warnings)

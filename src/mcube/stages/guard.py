@@ -393,10 +393,11 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
 
     if spliced and chk.print_ready and target is not None and out.n_faces > 1.01 * target + 2:
         # The repaired region is undecimated; when that misses the target by
-        # more than 1 %, decimate again with it frozen and keep that if sound.
+        # more than 1 %, decimate again with it frozen and keep that if sound
+        # and smaller (with most of the surface frozen it can end larger).
         kept_warnings = dec_warnings
         again, again_map, again_chk = run(level > 0)
-        if again_chk.print_ready:
+        if again_chk.print_ready and again.n_faces < out.n_faces:
             out, vmap, chk = again, again_map, again_chk
         else:
             n_in = mesh.n_faces
