@@ -117,6 +117,45 @@ def test_decimate_reproduces_fast_simplification_when_nothing_is_refused():
     assert tris(ours, res.mesh.faces) == tris(p, f)
 
 
+def _sphere_with_fin():
+    """A sphere (r = 10 mm) carrying a thin fin (1.4 x 12 x 16 mm), oblique grid: a thin part to shave off."""
+    def fn(x):
+        q = np.abs(x - [0.0, 0.0, 14.0]) - [0.7, 6.0, 8.0]
+        fin = np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(axis=-1), 0)
+        return np.minimum(np.linalg.norm(x, axis=-1) - 10.0, fin)
+    return sdf_mesh(fn, (40, 40, 56), (0.6, 0.6, 0.6), (0, 0, 4), rot=rotation(20, 10, 0))
+
+
+def test_cluster_quadrics_carry_the_original_surface_into_a_second_pass():
+    """Quadrics summed from the input per output vertex: with the identity map they
+    are the kernel's own (the same decimation, up to summation order); as the
+    start of a second pass they keep measuring against the input, so 50 % then
+    down to 5 % is as close to the input as one pass to 5 %, where fresh
+    quadrics take the first output for the truth and drift."""
+    from mcube.stages.deviation import deviation_details
+
+    m = DECIMATION_CASES["torus"]()
+    same = dec.decimate(m, reduction=0.5, quadrics=dec.cluster_quadrics(m, np.arange(m.n_vertices), m))
+    plain = dec.decimate(m, reduction=0.5)
+    assert same.mesh.n_faces == plain.mesh.n_faces
+    assert np.abs(same.mesh.vertices - plain.mesh.vertices).max() < 1e-6
+
+    m = _sphere_with_fin()
+    target = m.n_faces // 20
+    first = dec.decimate(m, reduction=0.5)
+    q = dec.cluster_quadrics(m, first.vertex_map, first.mesh)
+    remembered = dec.decimate(first.mesh, target_faces=target, quadrics=q).mesh
+    fresh = dec.decimate(first.mesh, target_faces=target).mesh
+    one_pass = dec.decimate(m, target_faces=target).mesh
+    assert closed_manifold(remembered) and remembered.n_faces == fresh.n_faces == one_pass.n_faces
+    err = {k: deviation_details(x, m).mean_mm for k, x in
+           (("remembered", remembered), ("fresh", fresh), ("one pass", one_pass))}
+    # measured: 0.030, 0.034 and 0.030 mm
+    assert err["remembered"] <= 1.03 * err["one pass"] < err["fresh"]
+    with pytest.raises(UsageError):
+        dec.decimate(m, reduction=0.5, quadrics=np.zeros((3, 10)))
+
+
 def test_decimate_max_error_is_respected():
     m = sdf_mesh(lambda x: torus_sdf(x, (0, 0, 0), 12.0, 4.5), (40, 40, 14), (0.8, 0.8, 0.9), (0, 0, 0))
     tol = 0.25

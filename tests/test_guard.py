@@ -167,31 +167,59 @@ def test_input_defects_are_not_chased(sphere):
     assert any("open edge" in p for p in g.check.problems)
 
 
-def test_a_larger_redecimation_is_not_kept(sphere, monkeypatch):
-    """When splicing misses the face target, the guard decimates again with the
-    repaired region frozen; a result that comes out larger than the spliced
-    mesh (most of the surface frozen) must not replace it, sound or not."""
+
+def _cap_through_once(monkeypatch):
+    """A decimator whose first result has a cap pushed through the far wall (a big patch to splice)."""
     import mcube.stages.decimate as dec
 
     real = dec.decimate
     calls = []
 
     def flaky(mesh, frozen=None, **kw):
-        if mesh.n_faces == warmup.tiny_solid().n_faces:
-            return real(mesh, frozen=frozen, **kw)
-        calls.append(frozen is not None)
-        if frozen is not None:  # the second attempt: nothing collapses
-            return real(mesh, frozen=frozen, reduction=0.0)
         res = real(mesh, frozen=frozen, **kw)
-        v = res.mesh.vertices.copy()
-        top = np.argsort(v[:, 2])[-12:]
-        v[top, 2] -= 40.0  # a cap pushed through the far wall: a big patch to splice
-        res.mesh = res.mesh.copy_with(vertices=v)
+        if mesh.n_faces == warmup.tiny_solid().n_faces:
+            return res
+        calls.append(kw)
+        if len(calls) == 1:
+            v = res.mesh.vertices.copy()
+            top = np.argsort(v[:, 2])[-12:]
+            v[top, 2] -= 40.0
+            res.mesh = res.mesh.copy_with(vertices=v)
         return res
 
     monkeypatch.setattr(dec, "decimate", flaky)
+    return calls
+
+
+def test_spliced_patches_are_decimated_further(sphere, monkeypatch):
+    """Splicing back a big patch misses the face target; the guard then decimates
+    the sound spliced mesh further (halving at most each time) and repairs that
+    against it, until the target is met: print-ready, no reduction warning."""
+    calls = _cap_through_once(monkeypatch)
     g = guard.smooth_and_decimate(sphere, smooth_iterations=0, decimation={"reduction": 0.5})
-    assert calls[:2] == [False, True]  # decimated, spliced, then decimated again
+    assert len(calls) >= 2 and "reduction" not in calls[1] and calls[1]["target_faces"]  # then topped up
     assert g.check.print_ready and check_mesh(g.mesh).print_ready
-    assert g.mesh.n_faces < sphere.n_faces  # the spliced mesh, not the undecimated retry
-    assert any("reduction" in w for w in g.warnings)
+    assert g.mesh.n_faces <= 0.5 * sphere.n_faces * 1.01 + 2
+    assert g.mesh.vertices[:, 2].min() > -16.0
+    assert not any("reduction" in w for w in g.warnings)
+
+
+def test_top_up_that_cannot_improve_keeps_the_spliced_mesh(sphere, monkeypatch):
+    """A top-up that ends no smaller (here: its decimation collapses nothing)
+    leaves the spliced mesh, with a warning giving the reduction reached."""
+    calls = _cap_through_once(monkeypatch)
+    import mcube.stages.decimate as dec
+
+    flaky = dec.decimate
+
+    def stuck(mesh, frozen=None, **kw):
+        if calls and "reduction" not in kw:  # the top-up (a face target only)
+            calls.append(kw)
+            return flaky(mesh, frozen=frozen, reduction=0.0)
+        return flaky(mesh, frozen=frozen, **kw)
+
+    monkeypatch.setattr(dec, "decimate", stuck)
+    g = guard.smooth_and_decimate(sphere, smooth_iterations=0, decimation={"reduction": 0.5})
+    assert g.check.print_ready and check_mesh(g.mesh).print_ready
+    assert 0.5 * sphere.n_faces * 1.01 + 2 < g.mesh.n_faces < sphere.n_faces
+    assert any("decimation reached" in w for w in g.warnings)

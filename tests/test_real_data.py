@@ -110,6 +110,20 @@ def test_pancreas_bone_defaults_stay_closed_and_keep_volume(pancreas_default):
     assert np.all(hi - lo > 100)
 
 
+def test_pancreas_bone_aggressive_decimation_stays_near_target_and_surface(pancreas_default, tmp_path):
+    """At 90 % thin bone crosses itself; the guard repairs, then decimates the
+    repaired patches further with the first pass's quadrics: print-ready within
+    1 % of the asked reduction, no further from the surface than one pass
+    (session 3 stopped at 85.7 %; fresh quadrics in the second pass gave 14 mm)."""
+    _, _, raw = pancreas_default
+    rep = run_extract(shared_path("ct-pancreas", "series"), tmp_path / "bone90.stl",
+                      ExtractOptions.merged({"iso": 300, "decimate": 0.9}))
+    assert rep["print_ready"], rep["problems"]
+    assert rep["faces"] <= 0.11 * raw["faces"]
+    assert rep["max_deviation_mm"] < 5.0 and rep["mean_deviation_mm"] < 0.3
+    assert rep["volume_mm3"] == pytest.approx(raw["volume_mm3"], rel=0.03)
+
+
 def test_totalsegmentator_jpeg2000_geometry():
     vol = load_volume(shared_path("totalsegmentator", "example_ct_dicom"))
     assert vol.shape == (512, 512, 20)

@@ -174,8 +174,11 @@ def _edge_error(Q, V, border, a, b):  # pragma: no cover - compiled
     return best, bx, by, bz
 
 
-def _init_kernel(V, F, frozen, cap):  # pragma: no cover - compiled
+def _init_kernel(V, F, frozen, cap, Q0):  # pragma: no cover - compiled
     """Vertex -> face lists, topology flags, quadrics, edge errors and face normals.
+
+    ``Q0``: per-vertex quadrics to start from (one row per vertex), or an
+    empty array to sum them from the faces.
 
     ``locked`` (returned) is ``frozen`` plus the vertices the topology pass
     says to keep; ``counts`` are the input's defect counts.
@@ -214,7 +217,7 @@ def _init_kernel(V, F, frozen, cap):  # pragma: no cover - compiled
         err[f, 4], err[f, 5], err[f, 6] = a, b, c
         D[f] = -(a * V[i, 0] + b * V[i, 1] + c * V[i, 2])
     Q = np.zeros((n, 10))
-    for v in range(n):
+    for v in range(n if Q0.shape[0] != n else 0):
         for r in range(vstart[v], vstart[v] + vcount[v]):
             f = refs[r] >> 2
             a, b, c, d = err[f, 4], err[f, 5], err[f, 6], D[f]
@@ -228,6 +231,8 @@ def _init_kernel(V, F, frozen, cap):  # pragma: no cover - compiled
             Q[v, 7] += c * c
             Q[v, 8] += c * d
             Q[v, 9] += d * d
+    if Q0.shape[0] == n:
+        Q[:, :] = Q0
     # Edge errors, each edge computed once (at its lower end, where both of
     # its faces are seen) for both faces holding it.
     emark = np.full(n, -1, np.int64)
@@ -275,7 +280,7 @@ def _build_refs(F, falive, vstart, vcount, refs):  # pragma: no cover - compiled
 
 
 def _collapse_kernel(V, F64, frozen, target, agg, max_sweeps, cos2_fold, cos2_turn, min_n2,
-                     head, tail, nxt0):  # pragma: no cover - compiled
+                     head, tail, nxt0, Q0):  # pragma: no cover - compiled
     """Threshold sweeps of safe edge collapses, in place.
 
     ``V`` (positions) and ``F`` (faces, relabelled) are working copies;
@@ -303,7 +308,7 @@ def _collapse_kernel(V, F64, frozen, target, agg, max_sweeps, cos2_fold, cos2_tu
     # the reference array grows as collapses append the merged vertex's
     # faces; compacted when full
     cap = 2 * 3 * m + 1024
-    Q, err, falive, vstart, vcount, refs, used, border, locked, counts = _init_kernel_jit(V, F, frozen, cap)
+    Q, err, falive, vstart, vcount, refs, used, border, locked, counts = _init_kernel_jit(V, F, frozen, cap, Q0)
     p = np.zeros(3)
     dirty = np.zeros(m, np.bool_)
     reasons = np.zeros(7, np.int64)
@@ -964,6 +969,7 @@ def decimate(
     max_error_mm: float | None = None,
     aggressiveness: float = 7.0,
     frozen: np.ndarray | None = None,
+    quadrics: np.ndarray | None = None,
 ) -> DecimationResult:
     """Quadric edge-collapse decimation that keeps a closed mesh closed and manifold.
 
@@ -985,6 +991,11 @@ def decimate(
     frozen : array of bool, optional
         One flag per input vertex: flagged vertices neither move nor merge,
         so faces whose three corners are all frozen come out unchanged.
+    quadrics : ndarray (N, 10), optional
+        Per-vertex error quadrics to start from instead of the input's own
+        planes, from :func:`cluster_quadrics`: decimating an already
+        decimated mesh further then still measures against the original
+        surface (fresh quadrics forget it and shave off thin protrusions).
 
     Returns
     -------
@@ -1052,14 +1063,20 @@ def decimate(
         return vm
 
     err = None
+    Q0 = None
+    if quadrics is not None:
+        quadrics = np.asarray(quadrics, dtype=np.float64)
+        if quadrics.shape != (mesh.n_vertices, 10):
+            raise UsageError(f"quadrics must have shape ({mesh.n_vertices}, 10), got {quadrics.shape}")
+        Q0 = np.ascontiguousarray(quadrics[kept])
     if max_error_mm is None:
-        run = _run(V0, F0, locked, target, float(aggressiveness))
+        run = _run(V0, F0, locked, target, float(aggressiveness), Q0)
     else:
         # Output samples about one input edge apart (a voxel or so): as dense
         # as the input surface itself.
         spacing = float(np.median(np.linalg.norm(V0[F0[:, 1]] - V0[F0[:, 0]], axis=1)))
         dev = _Deviation(V0, F0, spacing, *_vertex_face_csr(F0, n0))
-        run, err = _bounded_run(V0, F0, locked, target, n_in, float(aggressiveness), float(max_error_mm), dev)
+        run, err = _bounded_run(V0, F0, locked, target, n_in, float(aggressiveness), float(max_error_mm), dev, Q0)
         if run is None:
             warnings.insert(0, f"decimation could not stay within {max_error_mm:g} mm; the mesh was left undecimated")
             run, err = _Run.identity(V0, F0, _defects(F0, n0)), 0.0
@@ -1096,6 +1113,32 @@ def decimate(
     return result(V, F, vertex_map(run), run.sweeps, run.skipped, err, run)
 
 
+def cluster_quadrics(source: Mesh, vertex_map: np.ndarray, mesh: Mesh) -> np.ndarray:
+    """The plane quadrics of ``source`` summed per vertex of ``mesh`` (for :func:`decimate`'s ``quadrics``).
+
+    ``vertex_map``: source vertex -> ``mesh`` vertex (``DecimationResult.vertex_map``,
+    or a composition of them); every source face adds its unit plane to its
+    three corners' images, as the collapse kernel's own quadrics do.
+    Expressed about ``mesh.vertices.mean(axis=0)``, the frame :func:`decimate` works in.
+    """
+    center = mesh.vertices.mean(axis=0) if mesh.n_vertices else np.zeros(3)
+    V = source.vertices - center
+    F = source.faces
+    nrm = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    ln = np.sqrt(np.einsum("ij,ij->i", nrm, nrm))
+    nrm = np.divide(nrm, ln[:, None], out=np.zeros_like(nrm), where=ln[:, None] > 0)
+    d = -np.einsum("ij,ij->i", nrm, V[F[:, 0]])
+    a, b, c = nrm[:, 0], nrm[:, 1], nrm[:, 2]
+    rows = np.stack([a * a, a * b, a * c, a * d, b * b, b * c, b * d, c * c, c * d, d * d], axis=1)
+    Q = np.zeros((mesh.n_vertices, 10))
+    for q in range(3):
+        target = vertex_map[F[:, q]]
+        ok = target >= 0
+        for k in range(10):
+            Q[:, k] += np.bincount(target[ok], weights=rows[ok, k], minlength=mesh.n_vertices)
+    return Q
+
+
 @dataclass
 class _Run:
     """One decimation: the compacted mesh and which input vertices each vertex carries.
@@ -1122,7 +1165,7 @@ class _Run:
         return cls(V0, F0, ids, ids, ids, np.full(V0.shape[0], -1, np.int64), ids, defects_in)
 
 
-def _bounded_run(V0, F0, locked, target, n_in, agg, max_error, dev):
+def _bounded_run(V0, F0, locked, target, n_in, agg, max_error, dev, Q0=None):
     """The smallest face count >= ``target`` whose decimation stays within ``max_error``.
 
     The collapse order does not depend on the target (a larger target stops
@@ -1137,7 +1180,7 @@ def _bounded_run(V0, F0, locked, target, n_in, agg, max_error, dev):
     n0 = V0.shape[0]
 
     def attempt(faces):
-        run = _run(V0, F0, locked, faces, agg)
+        run = _run(V0, F0, locked, faces, agg, Q0)
         a_faces, b_faces = _changed_faces(run, F0, n0)
         return run, dev(run.V, run.F, max_error, a_faces, b_faces, run.rep)
 
@@ -1158,7 +1201,7 @@ def _bounded_run(V0, F0, locked, target, n_in, agg, max_error, dev):
     return best
 
 
-def _run(V0, F0, frozen, target, agg) -> _Run:
+def _run(V0, F0, frozen, target, agg, Q0=None) -> _Run:
     """Run the collapse kernel on copies of the (compacted, centred) input.
 
     ``defects_in`` of the result: the input's edge defects (non-manifold
@@ -1175,7 +1218,7 @@ def _run(V0, F0, frozen, target, agg) -> _Run:
     falive, reasons, sweeps, counts = _jit(_collapse_kernel)(
         V, F, frozen, int(target), float(agg), MAX_SWEEPS,
         math.cos(math.radians(MAX_FOLD_DEG)) ** 2, math.cos(math.radians(MAX_TURN_DEG)) ** 2, min_n2,
-        head, tail, nxt0,
+        head, tail, nxt0, np.zeros((0, 10)) if Q0 is None else Q0,
     )
     d_in = _Defects(*[int(c) for c in counts])
     if reasons[1:].any():

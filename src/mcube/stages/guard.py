@@ -30,11 +30,15 @@ Measured on the pancreas bone at 50 %: 22 crossing pairs after decimation,
 (the specks, mostly), 424 012 faces for a target of 423 871. Recognising
 the smoothing's crossings saved the second round (0.2 s); splicing costs
 0.04 s where re-decimating with the region frozen cost 1.8 s. At 90 % (247
-crossings) seven rounds reach a print-ready 85.7 %, where re-decimation
-never converged and the guard fell back to the undecimated surface.
+crossings) seven rounds and a top-up reach a print-ready 89.2 %.
 
-When splicing misses the face target by more than 1 %, the decimation is run
-once more with the repaired region frozen, and kept if it checks clean. When
+When splicing misses the face target by more than 1 %, the sound spliced
+mesh is decimated further (:func:`_top_up`: at most halving its faces each
+time, with the first decimation's quadrics, repaired the same way against
+it) while that gains. Pancreas at 90 %: 89.2 % print-ready, maximum
+deviation 3.8 mm, where re-decimating everything with the repaired region
+frozen (2 s) failed its check and left 85.7 %; at 95 %: 91.3 % where it left
+13.9 % (the first round had put back 275 k of 424 k vertices). When
 the defects cannot be localised (they were in the input) or do not go away
 in :data:`MAX_ROUNDS` rounds, the result is the input surface with a warning -
 never a worse mesh than the one given.
@@ -54,6 +58,8 @@ log = logging.getLogger("mcube")
 
 #: Repair rounds before giving up (each a splice and an incremental check, ~0.1 s on 424 k faces).
 MAX_ROUNDS = 8
+#: Further decimations of the repaired patches when the result misses its face target (see :func:`_top_up`).
+MAX_TOP_UPS = 6
 
 
 @dataclass
@@ -310,6 +316,7 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
         if lost.any():
             level[lost[np.maximum(shells.vertex_label, 0)] & (shells.vertex_label >= 0)] = 2
             smoothed = _put_back(smoothed, mesh, level)
+    specks = level == 2
     timer["smooth"] += time.perf_counter() - t
 
     dec_warnings: list[str] = []
@@ -392,16 +399,24 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
             spliced = False
 
     if spliced and chk.print_ready and target is not None and out.n_faces > 1.01 * target + 2:
-        # The repaired region is undecimated; when that misses the target by
-        # more than 1 %, decimate again with it frozen and keep that if sound
-        # and smaller (with most of the surface frozen it can end larger).
-        kept_warnings = dec_warnings
-        again, again_map, again_chk = run(level > 0)
-        if again_chk.print_ready and again.n_faces < out.n_faces:
-            out, vmap, chk = again, again_map, again_chk
-        else:
+        # The repaired patches are undecimated; when that misses the target
+        # by more than 1 %, decimate the patches of this sound mesh further
+        # (the rest frozen) and repair that the same way, against this mesh.
+        for _ in range(MAX_TOP_UPS):
+            t0, checking = time.perf_counter(), timer["check"]
+            up = _top_up(out, vmap, level, specks, smoothed, target, max_rounds,
+                         lambda m, **kw: timed("check", check_mesh, m, **kw))
+            timer["decimate"] += time.perf_counter() - t0 - (timer["check"] - checking)
+            if up.mesh is None:
+                break
+            out, vmap, chk = up.mesh, up.vertex_map, up.check
+            level[up.merged] = 0  # decimated after all
+            dec_warnings = []  # the first decimation's figures no longer describe the result
+            if out.n_faces <= 1.01 * target + 2:
+                break
+        if out.n_faces > 1.01 * target + 2:
             n_in = mesh.n_faces
-            dec_warnings = kept_warnings + [
+            dec_warnings = dec_warnings + [
                 f"decimation reached {1 - out.n_faces / n_in:.1%} reduction (asked {1 - target / n_in:.1%}): "
                 f"{int(np.count_nonzero(level > 0))} vertices around crossings and collapsing specks were "
                 "left undecimated"]
@@ -423,6 +438,67 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
         stages.append(_stage("decimate", timer["decimate"], out, repair_rounds=rounds))
     return Guarded(mesh=out, check=chk, stages=stages, warnings=warnings,
                    restored_vertices=restored, rounds=rounds, check_seconds=timer["check"])
+
+
+@dataclass
+class _TopUp:
+    mesh: Mesh | None  # None: no sound, smaller mesh was found
+    vertex_map: np.ndarray | None = None  # guard input vertex -> vertex of ``mesh``
+    check: object = None
+    merged: np.ndarray | None = None  # guard input vertices merged by this decimation
+
+
+def _top_up(sound: Mesh, vmap: np.ndarray, level: np.ndarray, specks: np.ndarray, source: Mesh, target: int,
+            max_rounds: int, check) -> _TopUp:
+    """Decimate ``sound`` (print-ready, its repaired patches undecimated) further towards ``target``.
+
+    The error quadrics are ``source``'s planes summed per vertex of ``sound``
+    (:func:`~mcube.stages.decimate.cluster_quadrics`), so the decimation goes
+    on measuring against the surface it started from; with fresh quadrics a
+    second pass takes its own output for the truth and shaves thin parts off
+    (pancreas at 90 %: 14 mm maximum deviation instead of 3.8 mm). Defects
+    are repaired by :func:`splice` against ``sound`` itself, so the worst
+    outcome is ``sound`` again (returned as ``mesh=None``).
+    """
+    from .decimate import cluster_quadrics, decimate
+
+    # Only the specks stay frozen, as in the first decimation. The
+    # undecimated patches have the cheapest edges, so they go first. At most
+    # halving per top-up: a collapse cluster then holds about two vertices of
+    # ``sound``, so a repair puts back little.
+    frozen = np.zeros(sound.n_vertices, dtype=bool)
+    on = specks & (vmap >= 0)
+    frozen[vmap[on]] = True
+    # The quadrics of the surface that was decimated (``source``), summed
+    # per cluster: the top-up measures against it, not against ``sound``.
+    res = decimate(sound, target_faces=max(target, sound.n_faces // 2), frozen=frozen if frozen.any() else None,
+                   quadrics=cluster_quadrics(source, vmap, sound))
+    cand, cmap = res.mesh, res.vertex_map
+    if cand.n_faces >= sound.n_faces:
+        return _TopUp(None)
+    chk = check(cand, locate=True)
+    for rounds in range(max_rounds):
+        if chk.print_ready:
+            break
+        bad = bad_faces(cand, chk, sound, cmap)
+        if not bad.any():
+            break
+        hit = np.zeros(cand.n_vertices, dtype=bool)
+        hit[cand.faces[bad].ravel()] = True
+        region = _grow(hit[cmap] & (cmap >= 0), sound.faces, 1 + rounds // 2)
+        sp = splice(sound, cand, cmap, region)
+        new = check(sp.mesh, locate=True, changed=sp.changed, known_pairs=_known_pairs(chk, sp.kept_faces))
+        if not all(a <= b for a, b in zip(_edge_defects(new), _edge_defects(chk))):
+            break
+        cand, cmap, chk = sp.mesh, sp.vertex_map, new
+    if not chk.print_ready or cand.n_faces >= 0.99 * sound.n_faces:
+        return _TopUp(None)
+    total = np.where(vmap >= 0, cmap[np.maximum(vmap, 0)], -1)
+    ok = total >= 0
+    size = np.bincount(total[ok], minlength=cand.n_vertices)
+    merged = np.zeros(level.shape[0], dtype=bool)
+    merged[ok] = size[total[ok]] > 1
+    return _TopUp(cand, total, chk, merged)
 
 
 def _put_back(smoothed: Mesh, source: Mesh, level: np.ndarray) -> Mesh:
