@@ -291,7 +291,8 @@ def _collapse_kernel(V, F64, frozen, target, agg, max_sweeps, cos2_fold, cos2_tu
     the normal it has before this collapse (both angles under 78 degrees);
     ``min_n2``: no new face may have a squared doubled area this small. Every current vertex stands
     for a cluster of input vertices: a linked list ``head[v] -> nxt0[...] ->
-    ... -> tail[v]`` (updated in place).
+    ... -> tail[v]`` (updated in place). ``Q0``: quadrics to start from (see
+    :func:`_init_kernel`), or an empty array.
 
     Returns ``(alive_faces, refusals, sweeps, input_defect_counts)``, the
     counts being open, non-manifold and misoriented edges and non-manifold
