@@ -223,3 +223,28 @@ def test_top_up_that_cannot_improve_keeps_the_spliced_mesh(sphere, monkeypatch):
     assert g.check.print_ready and check_mesh(g.mesh).print_ready
     assert 0.5 * sphere.n_faces * 1.01 + 2 < g.mesh.n_faces < sphere.n_faces
     assert any("decimation reached" in w for w in g.warnings)
+
+
+def test_deep_reductions_go_in_steps(sphere, monkeypatch):
+    """A 95 % request: the first pass stops at CASCADE_FROM of the faces, top-ups
+    (each at most halving, with the first pass's quadrics) reach the target."""
+    import mcube.stages.decimate as dec
+
+    real = dec.decimate
+    calls = []
+
+    def recording(mesh, **kw):
+        if mesh.n_faces != warmup.tiny_solid().n_faces:
+            calls.append((mesh.n_faces, kw.get("target_faces"), kw.get("quadrics") is not None))
+        return real(mesh, **kw)
+
+    monkeypatch.setattr(dec, "decimate", recording)
+    g = guard.smooth_and_decimate(sphere, smooth_iterations=5, decimation={"reduction": 0.95})
+    n = sphere.n_faces
+    assert calls[0] == (n, int(np.ceil(guard.CASCADE_FROM * n)), False)
+    assert all(t >= faces // 2 and q for faces, t, q in calls[1:])  # halving at most, quadrics carried
+    assert g.check.print_ready and check_mesh(g.mesh).print_ready
+    assert g.mesh.n_faces <= 0.05 * n * 1.01 + 2 and not g.warnings
+    assert guard._face_goal({"reduction": 0.95}, n) == round(0.05 * n)
+    assert guard._face_goal({"reduction": 1.5}, n) is None  # left to decimate's validation
+    assert guard._face_goal({"reduction": 0.9, "max_error_mm": 0.5}, n) is None

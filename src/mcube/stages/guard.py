@@ -29,16 +29,19 @@ Measured on the pancreas bone at 50 %: 22 crossing pairs after decimation,
 17 of them the smoothing's; one round, 10 451 of 424 k vertices put back
 (the specks, mostly), 424 012 faces for a target of 423 871. Recognising
 the smoothing's crossings saved the second round (0.2 s); splicing costs
-0.04 s where re-decimating with the region frozen cost 1.8 s. At 90 % (247
-crossings) seven rounds and a top-up reach a print-ready 89.2 %.
+0.04 s where re-decimating with the region frozen cost 1.8 s.
 
 When splicing misses the face target by more than 1 %, the sound spliced
 mesh is decimated further (:func:`_top_up`: at most halving its faces each
 time, with the first decimation's quadrics, repaired the same way against
-it) while that gains. Pancreas at 90 %: 89.2 % print-ready, maximum
-deviation 3.8 mm, where re-decimating everything with the repaired region
-frozen (2 s) failed its check and left 85.7 %; at 95 %: 91.3 % where it left
-13.9 % (the first round had put back 275 k of 424 k vertices). When
+it) while that gains. Reductions deeper than 85 % (:data:`CASCADE_FROM`)
+start with a first pass to 15 % of the faces and go on that way. Pancreas
+bone (iso 300), guard alone: 90 % -> 89.4 % print-ready in 4.4 s, 95 % ->
+90.7 % in 4.0 s, where re-decimating everything with the repaired region
+frozen failed its check and left 85.7 % (4.8 s) and 13.9 % (9.4 s: one pass
+to 94 % had made collapse clusters so big that the first round put back
+275 k of 424 k vertices); at iso 150, 95 % now gives 94.0 % where the guard
+used to give up and keep the undecimated surface. When
 the defects cannot be localised (they were in the input) or do not go away
 in :data:`MAX_ROUNDS` rounds, the result is the input surface with a warning -
 never a worse mesh than the one given.
@@ -46,6 +49,7 @@ never a worse mesh than the one given.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -60,6 +64,8 @@ log = logging.getLogger("mcube")
 MAX_ROUNDS = 8
 #: Further decimations of the repaired patches when the result misses its face target (see :func:`_top_up`).
 MAX_TOP_UPS = 6
+#: Deeper reductions start with a first pass to this fraction of the faces and go on by top-ups.
+CASCADE_FROM = 0.15
 
 
 @dataclass
@@ -121,6 +127,18 @@ def bad_faces(mesh: Mesh, chk, source: Mesh, vertex_map: np.ndarray | None, shel
         flipped = np.append(shells.collapsed(va[:n]), False)
         bad |= flipped[shell]
     return bad
+
+
+def _face_goal(decimation: dict | None, n_faces: int) -> int | None:
+    """The face count a valid face-target request asks for (None otherwise: decimate validates)."""
+    if not decimation or decimation.get("max_error_mm"):
+        return None
+    faces, reduction = decimation.get("target_faces"), decimation.get("reduction")
+    if faces is not None:
+        return min(int(faces), n_faces) if int(faces) >= 4 else None
+    if reduction is not None and 0.0 < float(reduction) < 1.0:
+        return max(int(round((1.0 - float(reduction)) * n_faces)), 4)
+    return None
 
 
 def _smoothing_crossings(smoothed: Mesh, region: np.ndarray) -> np.ndarray:
@@ -322,6 +340,13 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
     dec_warnings: list[str] = []
     target = None
     warm = None
+    first_pass, goal = decimation, _face_goal(decimation, mesh.n_faces)
+    if goal is not None and goal < CASCADE_FROM * mesh.n_faces:
+        # A deep reduction in one pass makes collapse clusters of ~20 input
+        # vertices, and undoing one around a crossing puts back a whole patch
+        # (pancreas at 95 %: 275 k of 424 k vertices in one round). So the
+        # first pass stops at a quarter of the faces and top-ups go on.
+        first_pass = {"target_faces": int(math.ceil(CASCADE_FROM * mesh.n_faces))}
 
     def timed(key, fn, *a, **kw):
         t0 = time.perf_counter()
@@ -337,7 +362,7 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
         else:
             from .decimate import decimate
 
-            res = timed("decimate", decimate, smoothed, frozen=frozen if frozen.any() else None, **decimation)
+            res = timed("decimate", decimate, smoothed, frozen=frozen if frozen.any() else None, **first_pass)
             out, vmap, dec_warnings, target = res.mesh, res.vertex_map, list(res.warnings), res.target_faces
         if warm is not None:  # before any parallel kernel of ours (see mcube.warmup)
             timed("decimate", warm.result)
@@ -398,13 +423,15 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
             out, vmap, chk = run(level > 0)
             spliced = False
 
-    if spliced and chk.print_ready and target is not None and out.n_faces > 1.01 * target + 2:
+    goal = goal if goal is not None else target
+    if (spliced or first_pass is not decimation) and chk.print_ready and goal is not None \
+            and out.n_faces > 1.01 * goal + 2:
         # The repaired patches are undecimated; when that misses the target
         # by more than 1 %, decimate the patches of this sound mesh further
         # (the rest frozen) and repair that the same way, against this mesh.
         for _ in range(MAX_TOP_UPS):
             t0, checking = time.perf_counter(), timer["check"]
-            up = _top_up(out, vmap, level, specks, smoothed, target, max_rounds,
+            up = _top_up(out, vmap, level, specks, smoothed, goal, max_rounds,
                          lambda m, **kw: timed("check", check_mesh, m, **kw))
             timer["decimate"] += time.perf_counter() - t0 - (timer["check"] - checking)
             if up.mesh is None:
@@ -412,12 +439,12 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
             out, vmap, chk = up.mesh, up.vertex_map, up.check
             level[up.merged] = 0  # decimated after all
             dec_warnings = []  # the first decimation's figures no longer describe the result
-            if out.n_faces <= 1.01 * target + 2:
+            if out.n_faces <= 1.01 * goal + 2:
                 break
-        if out.n_faces > 1.01 * target + 2:
+        if out.n_faces > 1.01 * goal + 2:
             n_in = mesh.n_faces
             dec_warnings = dec_warnings + [
-                f"decimation reached {1 - out.n_faces / n_in:.1%} reduction (asked {1 - target / n_in:.1%}): "
+                f"decimation reached {1 - out.n_faces / n_in:.1%} reduction (asked {1 - goal / n_in:.1%}): "
                 f"{int(np.count_nonzero(level > 0))} vertices around crossings and collapsing specks were "
                 "left undecimated"]
 
