@@ -366,17 +366,16 @@ def _nothing_left_running() -> bool:
     return all(t is me or t.daemon or not t.is_alive() for t in threading.enumerate())
 
 
-def _usage_errors() -> tuple[type, type]:
-    """(ClickException, Abort) as raised by this Typer's parser.
+def _usage_error() -> type:
+    """The ClickException class this Typer's parser raises.
 
     Typer 0.2x parses with its own copy of click (``typer._click``), whose
     exceptions are not the installed click's: catching ``click.ClickException``
     turned every mistyped option into an "internal error" (exit 70). Taken from
-    Typer's public classes, so this holds with and without the copy.
+    Typer's public classes, so this holds with and without the copy (its
+    ``typer.Abort`` is the parser's Abort in both).
     """
-    usage = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException")
-    aborts = tuple({typer.Abort} | {c for c in typer.Abort.__mro__ if c.__name__ == "Abort"})
-    return usage, aborts
+    return next(c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException")
 
 
 def _main(argv: list[str]) -> int:
@@ -395,7 +394,7 @@ def _main(argv: list[str]) -> int:
     except ValueError:  # not in the main thread (tests calling main())
         pass
     cmd = typer.main.get_command(app)
-    usage_error, aborts = _usage_errors()
+    usage_error = _usage_error()
     try:
         code = cmd.main(args=argv, prog_name="mcube", standalone_mode=False)
     except McubeError as exc:
@@ -406,7 +405,7 @@ def _main(argv: list[str]) -> int:
     except usage_error as exc:
         exc.show()
         return exc.exit_code
-    except (KeyboardInterrupt, *aborts):
+    except (KeyboardInterrupt, typer.Abort):
         from .io.atomic import remove_partial_outputs
 
         remove_partial_outputs()

@@ -174,6 +174,45 @@ def _edge_error(Q, V, border, a, b):  # pragma: no cover - compiled
     return best, bx, by, bz
 
 
+def _plane(V, F, f):  # pragma: no cover - compiled
+    """Unit normal and offset ``(a, b, c, d)`` of face ``f``'s plane, as fast-simplification computes it."""
+    i, j, k = F[f, 0], F[f, 1], F[f, 2]
+    ux, uy, uz = V[j, 0] - V[i, 0], V[j, 1] - V[i, 1], V[j, 2] - V[i, 2]
+    vx, vy, vz = V[k, 0] - V[i, 0], V[k, 1] - V[i, 1], V[k, 2] - V[i, 2]
+    a = uy * vz - uz * vy
+    b = uz * vx - ux * vz
+    c = ux * vy - uy * vx
+    ln = math.sqrt(a * a + b * b + c * c)
+    if ln > 0.0:
+        a, b, c = a / ln, b / ln, c / ln
+    else:
+        # fast-simplification gets NaN here; zero keeps the quadric finite
+        a, b, c = 0.0, 0.0, 0.0
+    return a, b, c, -(a * V[i, 0] + b * V[i, 1] + c * V[i, 2])
+
+
+def _cluster_quadrics_kernel(V, F, vmap, n_out):  # pragma: no cover - compiled
+    """Each face's plane quadric added to the images ``vmap`` of its corners, in face order."""
+    Q = np.zeros((n_out, 10))
+    for f in range(F.shape[0]):
+        a, b, c, d = _plane_jit(V, F, f)
+        for q in range(3):
+            v = vmap[F[f, q]]
+            if v < 0:
+                continue
+            Q[v, 0] += a * a
+            Q[v, 1] += a * b
+            Q[v, 2] += a * c
+            Q[v, 3] += a * d
+            Q[v, 4] += b * b
+            Q[v, 5] += b * c
+            Q[v, 6] += b * d
+            Q[v, 7] += c * c
+            Q[v, 8] += c * d
+            Q[v, 9] += d * d
+    return Q
+
+
 def _init_kernel(V, F, frozen, cap, Q0):  # pragma: no cover - compiled
     """Vertex -> face lists, topology flags, quadrics, edge errors and face normals.
 
@@ -202,20 +241,7 @@ def _init_kernel(V, F, frozen, cap, Q0):  # pragma: no cover - compiled
     err = np.zeros((m, 8))
     D = np.empty(m)
     for f in range(m):
-        i, j, k = F[f, 0], F[f, 1], F[f, 2]
-        ux, uy, uz = V[j, 0] - V[i, 0], V[j, 1] - V[i, 1], V[j, 2] - V[i, 2]
-        vx, vy, vz = V[k, 0] - V[i, 0], V[k, 1] - V[i, 1], V[k, 2] - V[i, 2]
-        a = uy * vz - uz * vy
-        b = uz * vx - ux * vz
-        c = ux * vy - uy * vx
-        ln = math.sqrt(a * a + b * b + c * c)
-        if ln > 0.0:
-            a, b, c = a / ln, b / ln, c / ln
-        else:
-            # fast-simplification gets NaN here; zero keeps the quadric finite
-            a, b, c = 0.0, 0.0, 0.0
-        err[f, 4], err[f, 5], err[f, 6] = a, b, c
-        D[f] = -(a * V[i, 0] + b * V[i, 1] + c * V[i, 2])
+        err[f, 4], err[f, 5], err[f, 6], D[f] = _plane_jit(V, F, f)
     Q = np.zeros((n, 10))
     for v in range(n if Q0.shape[0] != n else 0):
         for r in range(vstart[v], vstart[v] + vcount[v]):
@@ -684,6 +710,7 @@ def _jit(fn):
 #: Compiled helpers. numba resolves globals when it compiles a kernel, so
 #: these are bound (by :func:`_jit`) before any kernel is built.
 _closest_sq_jit = None
+_plane_jit = None
 _edge_error_jit = None
 _build_refs_jit = None
 _init_kernel_jit = None
@@ -691,7 +718,7 @@ _ring_topology_jit = None
 
 
 def _bind_helpers():
-    global _closest_sq_jit, _edge_error_jit, _build_refs_jit, _init_kernel_jit, _ring_topology_jit
+    global _closest_sq_jit, _plane_jit, _edge_error_jit, _build_refs_jit, _init_kernel_jit, _ring_topology_jit
     if _edge_error_jit is None:
         from .._numba import numba
 
@@ -700,6 +727,7 @@ def _bind_helpers():
 
         _closest_sq_jit = _closest_sq
 
+        _plane_jit = numba.njit(cache=True, inline="always")(_plane)
         _edge_error_jit = numba.njit(cache=True, inline="always")(_edge_error)
         _build_refs_jit = numba.njit(cache=True)(_build_refs)
         _ring_topology_jit = numba.njit(cache=True)(_ring_topology)
@@ -1119,25 +1147,15 @@ def cluster_quadrics(source: Mesh, vertex_map: np.ndarray, mesh: Mesh) -> np.nda
 
     ``vertex_map``: source vertex -> ``mesh`` vertex (``DecimationResult.vertex_map``,
     or a composition of them); every source face adds its unit plane to its
-    three corners' images, as the collapse kernel's own quadrics do.
+    three corners' images, with the collapse kernel's own plane and in its
+    order (so with the identity map these are its quadrics, bit for bit).
     Expressed about ``mesh.vertices.mean(axis=0)``, the frame :func:`decimate` works in.
     """
     center = mesh.vertices.mean(axis=0) if mesh.n_vertices else np.zeros(3)
-    V = source.vertices - center
-    F = source.faces
-    nrm = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    ln = np.sqrt(np.einsum("ij,ij->i", nrm, nrm))
-    nrm = np.divide(nrm, ln[:, None], out=np.zeros_like(nrm), where=ln[:, None] > 0)
-    d = -np.einsum("ij,ij->i", nrm, V[F[:, 0]])
-    a, b, c = nrm[:, 0], nrm[:, 1], nrm[:, 2]
-    rows = np.stack([a * a, a * b, a * c, a * d, b * b, b * c, b * d, c * c, c * d, d * d], axis=1)
-    Q = np.zeros((mesh.n_vertices, 10))
-    for q in range(3):
-        target = vertex_map[F[:, q]]
-        ok = target >= 0
-        for k in range(10):
-            Q[:, k] += np.bincount(target[ok], weights=rows[ok, k], minlength=mesh.n_vertices)
-    return Q
+    V = np.ascontiguousarray(source.vertices - center, dtype=np.float64)
+    F = np.ascontiguousarray(source.faces, dtype=np.int64)
+    vm = np.ascontiguousarray(vertex_map, dtype=np.int64)
+    return _jit(_cluster_quadrics_kernel)(V, F, vm, mesh.n_vertices)
 
 
 @dataclass

@@ -268,6 +268,22 @@ def _edge_defects(chk) -> tuple:
             chk.duplicate_faces)
 
 
+def _no_worse_edges(new, old) -> bool:
+    """No edge-level defect count of check ``new`` exceeds ``old``'s (a splice may only fix)."""
+    return all(a <= b for a, b in zip(_edge_defects(new), _edge_defects(old)))
+
+
+def _defect_region(out: Mesh, chk, source: Mesh, vertex_map: np.ndarray | None, shells, rings: int):
+    """Source vertices behind ``out``'s defective faces, grown by ``rings``; None when no face is to blame."""
+    bad = bad_faces(out, chk, source, vertex_map, shells)
+    if not bad.any():
+        return None
+    hit = np.zeros(out.n_vertices, dtype=bool)
+    hit[out.faces[bad].ravel()] = True
+    region = hit[vertex_map] & (vertex_map >= 0) if vertex_map is not None else hit
+    return _grow(region, source.faces, rings)
+
+
 def _stage(name: str, seconds: float, mesh: Mesh, **extra) -> dict:
     from .measure import signed_volume
 
@@ -345,7 +361,7 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
         # A deep reduction in one pass makes collapse clusters of ~20 input
         # vertices, and undoing one around a crossing puts back a whole patch
         # (pancreas at 95 %: 275 k of 424 k vertices in one round). So the
-        # first pass stops at a quarter of the faces and top-ups go on.
+        # first pass stops at CASCADE_FROM of the faces and top-ups go on.
         first_pass = {"target_faces": int(math.ceil(CASCADE_FROM * mesh.n_faces))}
 
     def timed(key, fn, *a, **kw):
@@ -385,13 +401,9 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
     rounds = 0
     spliced = False
     while not chk.print_ready and rounds < max_rounds:
-        bad = bad_faces(out, chk, mesh, vmap, shells)
-        if not bad.any():
+        region = _defect_region(out, chk, mesh, vmap, shells, 1 + rounds // 2)
+        if region is None:
             break  # open or non-manifold edges: not something a vertex can undo
-        hit = np.zeros(out.n_vertices, dtype=bool)
-        hit[out.faces[bad].ravel()] = True
-        region = hit[vmap] & (vmap >= 0) if vmap is not None else hit
-        region = _grow(region, mesh.faces, 1 + rounds // 2)
         if not (region & (level < 2)).any():
             break  # the defects sit on input vertices already put back: the input's own
         rounds += 1
@@ -414,10 +426,10 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
         timer["decimate" if decimation is not None else "smooth"] += time.perf_counter() - t0
         new_chk = timed("check", check_mesh, sp.mesh, locate=True, changed=sp.changed,
                         known_pairs=_known_pairs(chk, sp.kept_faces))
-        log.debug("guard round %d: %d defects (%s) -> %d vertices out of the decimation, %d put back -> %s",
-                  rounds, int(bad.sum()), "; ".join(chk.problems), int(np.count_nonzero(level == 1)),
+        log.debug("guard round %d: %s around %d vertices -> %d vertices out of the decimation, %d put back -> %s",
+                  rounds, "; ".join(chk.problems), int(region.sum()), int(np.count_nonzero(level == 1)),
                   int(np.count_nonzero(level == 2)), "; ".join(new_chk.problems) or "print-ready")
-        if all(a <= b for a, b in zip(_edge_defects(new_chk), _edge_defects(chk))):
+        if _no_worse_edges(new_chk, chk):
             out, vmap, chk, spliced = sp.mesh, (sp.vertex_map if vmap is not None else None), new_chk, True
         else:  # the undone collapses do not fit their neighbours' (rare): decimate again around them
             out, vmap, chk = run(level > 0)
@@ -426,9 +438,10 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
     goal = goal if goal is not None else target
     if (spliced or first_pass is not decimation) and chk.print_ready and goal is not None \
             and out.n_faces > 1.01 * goal + 2:
-        # The repaired patches are undecimated; when that misses the target
-        # by more than 1 %, decimate the patches of this sound mesh further
-        # (the rest frozen) and repair that the same way, against this mesh.
+        # The repaired patches are undecimated (or the first pass stopped
+        # early on purpose); while the target is missed by more than 1 %,
+        # decimate this sound mesh further and repair that the same way,
+        # against it.
         for _ in range(MAX_TOP_UPS):
             t0, checking = time.perf_counter(), timer["check"]
             up = _top_up(out, vmap, level, specks, smoothed, goal, max_rounds,
@@ -469,6 +482,8 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
 
 @dataclass
 class _TopUp:
+    """A sound, smaller mesh from :func:`_top_up`, or ``mesh=None``."""
+
     mesh: Mesh | None  # None: no sound, smaller mesh was found
     vertex_map: np.ndarray | None = None  # guard input vertex -> vertex of ``mesh``
     check: object = None
@@ -507,15 +522,12 @@ def _top_up(sound: Mesh, vmap: np.ndarray, level: np.ndarray, specks: np.ndarray
     for rounds in range(max_rounds):
         if chk.print_ready:
             break
-        bad = bad_faces(cand, chk, sound, cmap)
-        if not bad.any():
+        region = _defect_region(cand, chk, sound, cmap, None, 1 + rounds // 2)
+        if region is None:
             break
-        hit = np.zeros(cand.n_vertices, dtype=bool)
-        hit[cand.faces[bad].ravel()] = True
-        region = _grow(hit[cmap] & (cmap >= 0), sound.faces, 1 + rounds // 2)
         sp = splice(sound, cand, cmap, region)
         new = check(sp.mesh, locate=True, changed=sp.changed, known_pairs=_known_pairs(chk, sp.kept_faces))
-        if not all(a <= b for a, b in zip(_edge_defects(new), _edge_defects(chk))):
+        if not _no_worse_edges(new, chk):
             break
         cand, cmap, chk = sp.mesh, sp.vertex_map, new
     if not chk.print_ready or cand.n_faces >= 0.99 * sound.n_faces:
