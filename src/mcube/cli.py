@@ -345,7 +345,10 @@ def main(argv: list[str] | None = None) -> None:
     0.19 s after every command (measured on ``mcube extract`` of the pancreas
     CT, 3.5 s in all), and there is nothing left for it to do. Called with an
     ``argv`` list (tests, other Python code) it raises ``SystemExit`` as usual.
+    It also keeps glibc's allocator to one arena then (:func:`_one_malloc_arena`).
     """
+    if argv is None:
+        _one_malloc_arena()
     code = _main(sys.argv[1:] if argv is None else argv)
     if argv is None and _nothing_left_running():
         for stream in (sys.stdout, sys.stderr):
@@ -356,6 +359,25 @@ def main(argv: list[str] | None = None) -> None:
         logging.shutdown()
         os._exit(code)
     sys.exit(code)
+
+
+def _one_malloc_arena() -> None:
+    """Have glibc serve every thread from one malloc arena (``M_ARENA_MAX = 1``).
+
+    By default each thread that allocates gets an arena of its own, and
+    memory freed in one arena is not reused by another: the decimation
+    threads (:mod:`mcube.stages.decimate_split`) could not reuse what
+    extraction and smoothing had freed on the main thread. Measured on the
+    512x512x300 CT-like volume: peak 569 -> 549 MB (the serial decimation's
+    548), same wall time. The threads' allocations are few and large, so
+    sharing the arena's lock costs nothing. No-op off glibc.
+    """
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").mallopt(-8, 1)  # M_ARENA_MAX from malloc.h
+    except (OSError, AttributeError):
+        pass
 
 
 def _nothing_left_running() -> bool:

@@ -16,6 +16,7 @@ here can fail the pipeline; an error only means the loads happen later.
 from __future__ import annotations
 
 import logging
+import threading
 
 import numpy as np
 
@@ -25,6 +26,7 @@ log = logging.getLogger("mcube")
 
 #: What this process has loaded already (a batch worker meshes many structures).
 _LOADED: set[str] = set()
+_DECIMATION_LOCK = threading.Lock()
 
 
 def _octahedron(r: float, outward: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -46,10 +48,14 @@ def load_decimation_kernels() -> None:
     loaded before :func:`start` competes for numba's compiler lock."""
     if "decimation" in _LOADED:
         return
+    from .stages import decimate_split
     from .stages.decimate import decimate
 
-    decimate(tiny_solid(), reduction=0.5)
-    _LOADED.add("decimation")
+    with _DECIMATION_LOCK:  # threads of one process (dask) may get here together
+        if "decimation" not in _LOADED:
+            decimate(tiny_solid(), reduction=0.5)  # (small: the serial kernel, no recursion)
+            decimate_split.load_kernels()
+            _LOADED.add("decimation")
 
 
 def load_mesh_kernels(deviation: bool = True) -> None:

@@ -35,6 +35,13 @@ outcome would be the same). Tetrahedral specks are set aside for good. The outpu
 topology is checked; a mesh with more defects than the input is never
 returned (the input is, with a warning).
 
+Meshes of :data:`~mcube.stages.decimate_split.MIN_FACES` faces and more are
+decimated in two slabs at once, with the same sweeps in step, then the band
+along their seam (:mod:`mcube.stages.decimate_split`): on the smoothed
+pancreas bone (848 k faces, 2 cores) 0.79 -> 0.57 s at 50 % and 1.27 ->
+0.80 s at 90 %, the same maximum deviation and the mean within 0.5 % of the
+serial run's. Smaller meshes take the serial kernel alone.
+
 ``max_error_mm`` bisects on the face count (the collapse order does not
 depend on the target), measuring each candidate exactly and two-sided -
 certified from input to output face by face, on dense samples from output
@@ -195,6 +202,8 @@ def _cluster_quadrics_kernel(V, F, vmap, n_out):  # pragma: no cover - compiled
     """Each face's plane quadric added to the images ``vmap`` of its corners, in face order."""
     Q = np.zeros((n_out, 10))
     for f in range(F.shape[0]):
+        if vmap[F[f, 0]] < 0 and vmap[F[f, 1]] < 0 and vmap[F[f, 2]] < 0:
+            continue  # a face no output vertex takes part of (e.g. outside a band, see decimate_split)
         a, b, c, d = _plane_jit(V, F, f)
         for q in range(3):
             v = vmap[F[f, q]]
@@ -305,27 +314,13 @@ def _build_refs(F, falive, vstart, vcount, refs):  # pragma: no cover - compiled
     return s
 
 
-def _collapse_kernel(V, F64, frozen, target, agg, max_sweeps, cos2_fold, cos2_turn, min_n2,
-                     head, tail, nxt0, Q0):  # pragma: no cover - compiled
-    """Threshold sweeps of safe edge collapses, in place.
+def _collapse_start(V, F64, frozen, Q0):  # pragma: no cover - compiled
+    """The state the sweeps work on: ``(F, S, st, counts)``.
 
-    ``V`` (positions) and ``F`` (faces, relabelled) are working copies;
-    ``frozen`` vertices never take part in a collapse, nor do the ends of
-    non-manifold or misoriented edges; vertices on open edges are border
-    vertices. ``cos2_fold`` and ``cos2_turn``: squared cosines of the
-    largest angle between a moved face's normal and its original normal, and
-    the normal it has before this collapse (both angles under 78 degrees);
-    ``min_n2``: no new face may have a squared doubled area this small. Every current vertex stands
-    for a cluster of input vertices: a linked list ``head[v] -> nxt0[...] ->
-    ... -> tail[v]`` (updated in place). ``Q0``: quadrics to start from (see
-    :func:`_init_kernel`), or an empty array.
-
-    Returns ``(alive_faces, refusals, sweeps, input_defect_counts)``, the
-    counts being open, non-manifold and misoriented edges and non-manifold
-    vertices; ``refusals`` counts attempts the safety tests refused although
-    fast-simplification's would pass: locked, not a 2-face edge, link
-    condition, border/valence, turn,
-    non-finite position (and a seventh slot, unused).
+    ``F``: int32 working copy of the faces; ``S``: the arrays the sweeps
+    update (see :func:`_collapse_sweep`); ``st``: its counters (references
+    used, the two stamps, faces alive, faces still visited, the clock, the
+    reference capacity); ``counts``: the input's defect counts.
     """
     # 32-bit vertex and face references inside: half the memory traffic of
     # the int64 arrays mcube passes around (2^29 faces at most)
@@ -345,7 +340,6 @@ def _collapse_kernel(V, F64, frozen, target, agg, max_sweeps, cos2_fold, cos2_tu
     ebuf = np.empty(n)
     estamp = 0
     n_alive = m
-    sweeps = 0
     # Faces still worth visiting, in face order (the order of the sweeps),
     # without the dead ones and without tetrahedra, which never lose a face.
     act = np.arange(m).astype(np.int32)
@@ -360,225 +354,251 @@ def _collapse_kernel(V, F64, frozen, target, agg, max_sweeps, cos2_fold, cos2_tu
     clock = 1
     vtime = np.zeros(n, np.int32)
     rtime = np.zeros((m, 3), np.int32)
-    for it in range(max_sweeps):
-        if n_alive <= target:
-            break
-        if it > 0 and it % 5 == 0:
-            used = _build_refs_jit(F, falive, vstart, vcount, refs)
-        dirty[:] = False
-        thr = 1e-9 * (it + 3.0) ** agg
-        sweeps = it + 1
-        n_coll = 0
-        waiting = False
-        k = 0
-        for ii in range(n_act):
-            i = act[ii]
-            if not falive[i] or stuck[i]:
-                continue
-            act[k] = i  # compacting as we go (faces only die behind the scan or at it)
-            k += 1
-            if dirty[i]:
-                continue
-            if err[i, 3] > thr:
+    st = np.zeros(8, np.int64)
+    st[0], st[1], st[2], st[3], st[4], st[5], st[6] = used, stamp, estamp, n_alive, n_act, clock, cap
+    S = (Q, err, falive, vstart, vcount, refs, border, locked, dirty, reasons, mark, emark, ebuf, act, stuck,
+         vtime, rtime, p)
+    return F, S, st, counts
+
+
+def _collapse_sweep(it, agg, stop_at, V, F, S, st, cos2_fold, cos2_turn, min_n2, head, tail,
+                    nxt0):  # pragma: no cover - compiled
+    """Threshold sweep ``it`` of safe edge collapses over the state of :func:`_collapse_start`, in place.
+
+    Stops early once ``stop_at`` faces are left. Returns False when it
+    collapsed nothing and no edge was waiting for a higher threshold (later
+    sweeps would repeat this one).
+
+    ``V`` (positions) and ``F`` (faces, relabelled) are working copies;
+    frozen vertices never take part in a collapse, nor do the ends of
+    non-manifold or misoriented edges; vertices on open edges are border
+    vertices. ``cos2_fold`` and ``cos2_turn``: squared cosines of the
+    largest angle between a moved face's normal and its original normal, and
+    the normal it has before this collapse (both angles under 78 degrees);
+    ``min_n2``: no new face may have a squared doubled area this small.
+    Every current vertex stands for a cluster of input vertices: a linked
+    list ``head[v] -> nxt0[...] -> ... -> tail[v]`` (updated in place).
+    ``S[9]`` counts the attempts the safety tests refused although
+    fast-simplification's would pass: locked, not a 2-face edge, link
+    condition, border/valence, turn, non-finite position (and a seventh
+    slot, unused).
+    """
+    (Q, err, falive, vstart, vcount, refs, border, locked, dirty, reasons, mark, emark, ebuf, act, stuck,
+     vtime, rtime, p) = S
+    used, stamp, estamp, n_alive, n_act, clock, cap = st[0], st[1], st[2], st[3], st[4], st[5], st[6]
+    if it > 0 and it % 5 == 0:
+        used = _build_refs_jit(F, falive, vstart, vcount, refs)
+    dirty[:] = False
+    thr = 1e-9 * (it + 3.0) ** agg
+    n_coll = 0
+    waiting = False
+    k = 0
+    for ii in range(n_act):
+        i = act[ii]
+        if not falive[i] or stuck[i]:
+            continue
+        act[k] = i  # compacting as we go (faces only die behind the scan or at it)
+        k += 1
+        if dirty[i]:
+            continue
+        if err[i, 3] > thr:
+            waiting = True
+            continue
+        for j in range(3):
+            if not err[i, j] < thr:
                 waiting = True
                 continue
-            for j in range(3):
-                if not err[i, j] < thr:
-                    waiting = True
-                    continue
-                a = F[i, j]
-                b = F[i, (j + 1) % 3]
-                if rtime[i, j] > 0 and vtime[a] <= rtime[i, j] and vtime[b] <= rtime[i, j]:
-                    continue  # refused before, and nothing around a or b has changed since
-                if border[a] != border[b]:
-                    rtime[i, j] = clock  # refused: the same again until something nearby changes
-                    continue  # fast-simplification's rule
-                if locked[a] or locked[b]:
-                    reasons[0] += 1
-                    rtime[i, j] = clock  # refused: the same again until something nearby changes
-                    continue
-                _, p[0], p[1], p[2] = _edge_error_jit(Q, V, border, a, b)
-                if not (np.isfinite(p[0]) and np.isfinite(p[1]) and np.isfinite(p[2])):
-                    reasons[5] += 1
-                    rtime[i, j] = clock  # refused: the same again until something nearby changes
-                    continue
-                # One pass over both endpoints' faces: neighbours for the link
-                # condition, and the fold/sliver/turn tests on the faces that
-                # survive and move.
-                stamp += 3
-                open_fan = border[a] or border[b]
-                n_a = 0
-                n_shared = 0
-                n_common = 0
-                n_only_b = 0
-                fs_bad = False
-                turn_bad = False
-                for side in range(2):
-                    u = a if side == 0 else b
-                    o = b if side == 0 else a
-                    ux, uy, uz = V[u, 0], V[u, 1], V[u, 2]
-                    for r in range(vstart[u], vstart[u] + vcount[u]):
-                        f = refs[r] >> 2
-                        if not falive[f]:
-                            continue
-                        k0 = refs[r] & 3
-                        i1 = F[f, (k0 + 1) % 3]
-                        i2 = F[f, (k0 + 2) % 3]
-                        shared = i1 == o or i2 == o
-                        # Neighbours: inside a closed fan each one follows the
-                        # vertex in exactly one face, on a border fan one does not.
-                        for q in range(2 if open_fan else 1):
-                            w = i1 if q == 0 else i2
-                            if w == o:
-                                continue
-                            if side == 0:
-                                if mark[w] != stamp:
-                                    mark[w] = stamp
-                                    n_a += 1
-                            elif mark[w] == stamp:
-                                mark[w] = stamp + 1
-                                n_common += 1
-                            elif mark[w] != stamp + 1 and mark[w] != stamp + 2:
-                                mark[w] = stamp + 2
-                                n_only_b += 1
-                        if shared and side == 0:
-                            n_shared += 1
-                        if shared:
-                            continue
-                        # fast-simplification's tests on unit edge vectors, written
-                        # with squared lengths instead of divisions and roots (the
-                        # same up to rounding): |cos| of the angle at p above 0.999
-                        # is a sliver, a normal under 0.2 of its original a fold.
-                        e1x, e1y, e1z = V[i1, 0] - p[0], V[i1, 1] - p[1], V[i1, 2] - p[2]
-                        e2x, e2y, e2z = V[i2, 0] - p[0], V[i2, 1] - p[1], V[i2, 2] - p[2]
-                        l12 = (e1x * e1x + e1y * e1y + e1z * e1z) * (e2x * e2x + e2y * e2y + e2z * e2z)
-                        d12 = e1x * e2x + e1y * e2y + e1z * e2z
-                        if l12 == 0.0 or d12 * d12 > 0.998001 * l12:
-                            fs_bad = True
-                            break
-                        nx = e1y * e2z - e1z * e2y
-                        ny = e1z * e2x - e1x * e2z
-                        nz = e1x * e2y - e1y * e2x
-                        ln2 = nx * nx + ny * ny + nz * nz
-                        if ln2 <= min_n2:
-                            turn_bad = True  # ours: a speck of a face (mcube.topology.degenerate_faces)
-                        f0, f1, f2 = err[f, 4], err[f, 5], err[f, 6]
-                        dn = nx * f0 + ny * f1 + nz * f2
-                        if f0 * f0 + f1 * f1 + f2 * f2 > 0.0:
-                            if dn < 0.0 or dn * dn < 0.04 * ln2:
-                                fs_bad = True
-                                break
-                            if dn * dn < cos2_fold * ln2:
-                                turn_bad = True  # ours, stricter: keep going (see above)
-                        if not turn_bad:
-                            # the face as it is now, u still in place
-                            g1x, g1y, g1z = V[i1, 0] - ux, V[i1, 1] - uy, V[i1, 2] - uz
-                            g2x, g2y, g2z = V[i2, 0] - ux, V[i2, 1] - uy, V[i2, 2] - uz
-                            mx = g1y * g2z - g1z * g2y
-                            my = g1z * g2x - g1x * g2z
-                            mz = g1x * g2y - g1y * g2x
-                            lm2 = mx * mx + my * my + mz * mz
-                            dm = nx * mx + ny * my + nz * mz
-                            if lm2 > 0.0 and (dm < 0.0 or dm * dm < cos2_turn * ln2 * lm2):
-                                turn_bad = True  # keep going: the fold test may refuse it anyway
-                    if fs_bad:
-                        break
-                if fs_bad:
-                    rtime[i, j] = clock  # refused: the same again until something nearby changes
-                    continue
-                # Link condition for an edge: the common neighbours are exactly
-                # the vertices opposite the edge (two inside, one on a border).
-                if n_shared == 0 or n_shared > 2:
-                    reasons[1] += 1
-                    rtime[i, j] = clock  # refused: the same again until something nearby changes
-                    continue
-                if n_common != n_shared:
-                    reasons[2] += 1
-                    rtime[i, j] = clock  # refused: the same again until something nearby changes
-                    continue
-                if n_shared == 2 and border[a] and border[b]:
-                    reasons[3] += 1
-                    rtime[i, j] = clock  # refused: the same again until something nearby changes
-                    continue
-                if n_a + n_only_b < (2 if (border[a] or border[b]) else 3):
-                    reasons[3] += 1
-                    if n_a + n_only_b == 2 and not (border[a] or border[b]):
-                        # a closed tetrahedron: no vertex outside it, so it never changes
-                        for r in range(vstart[a], vstart[a] + vcount[a]):
-                            stuck[refs[r] >> 2] = True
-                        for r in range(vstart[b], vstart[b] + vcount[b]):
-                            stuck[refs[r] >> 2] = True
-                    rtime[i, j] = clock  # refused: the same again until something nearby changes
-                    continue
-                if turn_bad:
-                    reasons[4] += 1
-                    rtime[i, j] = clock  # refused: the same again until something nearby changes
-                    continue
-                # Apply: a absorbs b.
-                if used + vcount[a] + vcount[b] > cap:
-                    used = _build_refs_jit(F, falive, vstart, vcount, refs)
-                start = used
-                for r in range(vstart[a], vstart[a] + vcount[a]):
-                    f = refs[r] >> 2
-                    if falive[f] and not (F[f, 0] == b or F[f, 1] == b or F[f, 2] == b):
-                        refs[used] = refs[r]
-                        used += 1
-                for r in range(vstart[b], vstart[b] + vcount[b]):
+            a = F[i, j]
+            b = F[i, (j + 1) % 3]
+            if rtime[i, j] > 0 and vtime[a] <= rtime[i, j] and vtime[b] <= rtime[i, j]:
+                continue  # refused before, and nothing around a or b has changed since
+            if border[a] != border[b]:
+                rtime[i, j] = clock  # refused: the same again until something nearby changes
+                continue  # fast-simplification's rule
+            if locked[a] or locked[b]:
+                reasons[0] += 1
+                rtime[i, j] = clock  # refused: the same again until something nearby changes
+                continue
+            _, p[0], p[1], p[2] = _edge_error_jit(Q, V, border, a, b)
+            if not (np.isfinite(p[0]) and np.isfinite(p[1]) and np.isfinite(p[2])):
+                reasons[5] += 1
+                rtime[i, j] = clock  # refused: the same again until something nearby changes
+                continue
+            # One pass over both endpoints' faces: neighbours for the link
+            # condition, and the fold/sliver/turn tests on the faces that
+            # survive and move.
+            stamp += 3
+            open_fan = border[a] or border[b]
+            n_a = 0
+            n_shared = 0
+            n_common = 0
+            n_only_b = 0
+            fs_bad = False
+            turn_bad = False
+            for side in range(2):
+                u = a if side == 0 else b
+                o = b if side == 0 else a
+                ux, uy, uz = V[u, 0], V[u, 1], V[u, 2]
+                for r in range(vstart[u], vstart[u] + vcount[u]):
                     f = refs[r] >> 2
                     if not falive[f]:
                         continue
-                    if F[f, 0] == a or F[f, 1] == a or F[f, 2] == a:
-                        falive[f] = False
-                        n_alive -= 1
+                    k0 = refs[r] & 3
+                    i1 = F[f, (k0 + 1) % 3]
+                    i2 = F[f, (k0 + 2) % 3]
+                    shared = i1 == o or i2 == o
+                    # Neighbours: inside a closed fan each one follows the
+                    # vertex in exactly one face, on a border fan one does not.
+                    for q in range(2 if open_fan else 1):
+                        w = i1 if q == 0 else i2
+                        if w == o:
+                            continue
+                        if side == 0:
+                            if mark[w] != stamp:
+                                mark[w] = stamp
+                                n_a += 1
+                        elif mark[w] == stamp:
+                            mark[w] = stamp + 1
+                            n_common += 1
+                        elif mark[w] != stamp + 1 and mark[w] != stamp + 2:
+                            mark[w] = stamp + 2
+                            n_only_b += 1
+                    if shared and side == 0:
+                        n_shared += 1
+                    if shared:
                         continue
-                    F[f, refs[r] & 3] = a
+                    # fast-simplification's tests on unit edge vectors, written
+                    # with squared lengths instead of divisions and roots (the
+                    # same up to rounding): |cos| of the angle at p above 0.999
+                    # is a sliver, a normal under 0.2 of its original a fold.
+                    e1x, e1y, e1z = V[i1, 0] - p[0], V[i1, 1] - p[1], V[i1, 2] - p[2]
+                    e2x, e2y, e2z = V[i2, 0] - p[0], V[i2, 1] - p[1], V[i2, 2] - p[2]
+                    l12 = (e1x * e1x + e1y * e1y + e1z * e1z) * (e2x * e2x + e2y * e2y + e2z * e2z)
+                    d12 = e1x * e2x + e1y * e2y + e1z * e2z
+                    if l12 == 0.0 or d12 * d12 > 0.998001 * l12:
+                        fs_bad = True
+                        break
+                    nx = e1y * e2z - e1z * e2y
+                    ny = e1z * e2x - e1x * e2z
+                    nz = e1x * e2y - e1y * e2x
+                    ln2 = nx * nx + ny * ny + nz * nz
+                    if ln2 <= min_n2:
+                        turn_bad = True  # ours: a speck of a face (mcube.topology.degenerate_faces)
+                    f0, f1, f2 = err[f, 4], err[f, 5], err[f, 6]
+                    dn = nx * f0 + ny * f1 + nz * f2
+                    if f0 * f0 + f1 * f1 + f2 * f2 > 0.0:
+                        if dn < 0.0 or dn * dn < 0.04 * ln2:
+                            fs_bad = True
+                            break
+                        if dn * dn < cos2_fold * ln2:
+                            turn_bad = True  # ours, stricter: keep going (see above)
+                    if not turn_bad:
+                        # the face as it is now, u still in place
+                        g1x, g1y, g1z = V[i1, 0] - ux, V[i1, 1] - uy, V[i1, 2] - uz
+                        g2x, g2y, g2z = V[i2, 0] - ux, V[i2, 1] - uy, V[i2, 2] - uz
+                        mx = g1y * g2z - g1z * g2y
+                        my = g1z * g2x - g1x * g2z
+                        mz = g1x * g2y - g1y * g2x
+                        lm2 = mx * mx + my * my + mz * mz
+                        dm = nx * mx + ny * my + nz * mz
+                        if lm2 > 0.0 and (dm < 0.0 or dm * dm < cos2_turn * ln2 * lm2):
+                            turn_bad = True  # keep going: the fold test may refuse it anyway
+                if fs_bad:
+                    break
+            if fs_bad:
+                rtime[i, j] = clock  # refused: the same again until something nearby changes
+                continue
+            # Link condition for an edge: the common neighbours are exactly
+            # the vertices opposite the edge (two inside, one on a border).
+            if n_shared == 0 or n_shared > 2:
+                reasons[1] += 1
+                rtime[i, j] = clock  # refused: the same again until something nearby changes
+                continue
+            if n_common != n_shared:
+                reasons[2] += 1
+                rtime[i, j] = clock  # refused: the same again until something nearby changes
+                continue
+            if n_shared == 2 and border[a] and border[b]:
+                reasons[3] += 1
+                rtime[i, j] = clock  # refused: the same again until something nearby changes
+                continue
+            if n_a + n_only_b < (2 if (border[a] or border[b]) else 3):
+                reasons[3] += 1
+                if n_a + n_only_b == 2 and not (border[a] or border[b]):
+                    # a closed tetrahedron: no vertex outside it, so it never changes
+                    for r in range(vstart[a], vstart[a] + vcount[a]):
+                        stuck[refs[r] >> 2] = True
+                    for r in range(vstart[b], vstart[b] + vcount[b]):
+                        stuck[refs[r] >> 2] = True
+                rtime[i, j] = clock  # refused: the same again until something nearby changes
+                continue
+            if turn_bad:
+                reasons[4] += 1
+                rtime[i, j] = clock  # refused: the same again until something nearby changes
+                continue
+            # Apply: a absorbs b.
+            if used + vcount[a] + vcount[b] > cap:
+                used = _build_refs_jit(F, falive, vstart, vcount, refs)
+            start = used
+            for r in range(vstart[a], vstart[a] + vcount[a]):
+                f = refs[r] >> 2
+                if falive[f] and not (F[f, 0] == b or F[f, 1] == b or F[f, 2] == b):
                     refs[used] = refs[r]
                     used += 1
-                cnt = used - start
-                if cnt <= vcount[a]:  # fits where a's list was: no growth
-                    for r in range(cnt):
-                        refs[vstart[a] + r] = refs[start + r]
-                    used = start
-                else:
-                    vstart[a] = start
-                vcount[a] = cnt
-                vcount[b] = 0
-                border[a] = border[a] or border[b]
-                V[a, 0], V[a, 1], V[a, 2] = p[0], p[1], p[2]
-                for c in range(10):
-                    Q[a, c] += Q[b, c]
-                nxt0[tail[a]] = head[b]
-                tail[a] = tail[b]
-                # New errors for the edges at a, each computed once for its two
-                # faces (the edge opposite a keeps its error).
-                estamp += 1
-                clock += 1
-                for r in range(vstart[a], vstart[a] + vcount[a]):
-                    f = refs[r] >> 2
-                    k0 = refs[r] & 3
-                    dirty[f] = True
-                    vtime[F[f, 0]] = clock
-                    vtime[F[f, 1]] = clock
-                    vtime[F[f, 2]] = clock
-                    for side in range(2):
-                        w = F[f, (k0 + 1) % 3] if side == 0 else F[f, (k0 + 2) % 3]
-                        if emark[w] != estamp:
-                            emark[w] = estamp
-                            ebuf[w] = _edge_error_jit(Q, V, border, a, w)[0]
-                        err[f, k0 if side == 0 else (k0 + 2) % 3] = ebuf[w]
-                    err[f, 3] = min(err[f, 0], min(err[f, 1], err[f, 2]))
-                n_coll += 1
-                break
-            if n_alive <= target:
-                for jj in range(ii + 1, n_act):  # the rest, unvisited
-                    act[k] = act[jj]
-                    k += 1
-                break
-        n_act = k
-        if n_coll == 0 and not waiting:
-            break  # every edge was tried and refused: later sweeps would repeat this one
-    F64[:, :] = F
-    return falive, reasons, sweeps, counts
+            for r in range(vstart[b], vstart[b] + vcount[b]):
+                f = refs[r] >> 2
+                if not falive[f]:
+                    continue
+                if F[f, 0] == a or F[f, 1] == a or F[f, 2] == a:
+                    falive[f] = False
+                    n_alive -= 1
+                    continue
+                F[f, refs[r] & 3] = a
+                refs[used] = refs[r]
+                used += 1
+            cnt = used - start
+            if cnt <= vcount[a]:  # fits where a's list was: no growth
+                for r in range(cnt):
+                    refs[vstart[a] + r] = refs[start + r]
+                used = start
+            else:
+                vstart[a] = start
+            vcount[a] = cnt
+            vcount[b] = 0
+            border[a] = border[a] or border[b]
+            V[a, 0], V[a, 1], V[a, 2] = p[0], p[1], p[2]
+            for c in range(10):
+                Q[a, c] += Q[b, c]
+            nxt0[tail[a]] = head[b]
+            tail[a] = tail[b]
+            # New errors for the edges at a, each computed once for its two
+            # faces (the edge opposite a keeps its error).
+            estamp += 1
+            clock += 1
+            for r in range(vstart[a], vstart[a] + vcount[a]):
+                f = refs[r] >> 2
+                k0 = refs[r] & 3
+                dirty[f] = True
+                vtime[F[f, 0]] = clock
+                vtime[F[f, 1]] = clock
+                vtime[F[f, 2]] = clock
+                for side in range(2):
+                    w = F[f, (k0 + 1) % 3] if side == 0 else F[f, (k0 + 2) % 3]
+                    if emark[w] != estamp:
+                        emark[w] = estamp
+                        ebuf[w] = _edge_error_jit(Q, V, border, a, w)[0]
+                    err[f, k0 if side == 0 else (k0 + 2) % 3] = ebuf[w]
+                err[f, 3] = min(err[f, 0], min(err[f, 1], err[f, 2]))
+            n_coll += 1
+            break
+        if n_alive <= stop_at:
+            for jj in range(ii + 1, n_act):  # the rest, unvisited
+                act[k] = act[jj]
+                k += 1
+            break
+    n_act = k
+    st[0], st[1], st[2], st[3], st[4], st[5] = used, stamp, estamp, n_alive, n_act, clock
+    return n_coll > 0 or waiting
 
 
 def _ring_topology(F, vstart, vcount, refs, border, keep, with_fans):  # pragma: no cover - compiled
@@ -715,10 +735,13 @@ _edge_error_jit = None
 _build_refs_jit = None
 _init_kernel_jit = None
 _ring_topology_jit = None
+_collapse_start_jit = None
+_collapse_sweep_jit = None
 
 
 def _bind_helpers():
     global _closest_sq_jit, _plane_jit, _edge_error_jit, _build_refs_jit, _init_kernel_jit, _ring_topology_jit
+    global _collapse_start_jit, _collapse_sweep_jit
     if _edge_error_jit is None:
         from .._numba import numba
 
@@ -732,6 +755,9 @@ def _bind_helpers():
         _build_refs_jit = numba.njit(cache=True)(_build_refs)
         _ring_topology_jit = numba.njit(cache=True)(_ring_topology)
         _init_kernel_jit = numba.njit(cache=True)(_init_kernel)
+        # nogil: decimate_split calls these two from its threads
+        _collapse_start_jit = numba.njit(cache=True, nogil=True)(_collapse_start)
+        _collapse_sweep_jit = numba.njit(cache=True, nogil=True)(_collapse_sweep)
 
 
 def surface_samples(vertices: np.ndarray, faces: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, float]:
@@ -999,6 +1025,7 @@ def decimate(
     aggressiveness: float = 7.0,
     frozen: np.ndarray | None = None,
     quadrics: np.ndarray | None = None,
+    verify: bool = True,
 ) -> DecimationResult:
     """Quadric edge-collapse decimation that keeps a closed mesh closed and manifold.
 
@@ -1025,6 +1052,12 @@ def decimate(
         planes, from :func:`cluster_quadrics`: decimating an already
         decimated mesh further then still measures against the original
         surface (fresh quadrics forget it and shave off thin protrusions).
+    verify : bool, default True
+        Count the output's edge defects and return the input instead if it
+        has more than the input had (never seen: every collapse is checked).
+        ``False`` is for callers that check the result anyway, like
+        :func:`mcube.stages.guard.smooth_and_decimate`, whose print-readiness
+        check would find such a mesh and replace it (0.05 s on 424 k faces).
 
     Returns
     -------
@@ -1069,8 +1102,7 @@ def decimate(
         V = V + center
         if run is not None:
             # vertices that absorbed nothing have not moved: bit for bit
-            single = run.head == run.tail
-            V[single] = mesh.vertices[kept[run.oid[single]]]
+            V[run.single] = mesh.vertices[kept[run.oid[run.single]]]
         out = mesh.copy_with(vertices=V, faces=F, normals=_normals_like(mesh, V, F))
         red = 1.0 - F.shape[0] / n_in if n_in else 0.0
         return DecimationResult(out, n_in, int(F.shape[0]), int(target), red, err, sweeps, skipped, warnings, vmap)
@@ -1098,7 +1130,12 @@ def decimate(
         if quadrics.shape != (mesh.n_vertices, 10):
             raise UsageError(f"quadrics must have shape ({mesh.n_vertices}, 10), got {quadrics.shape}")
         Q0 = np.ascontiguousarray(quadrics[kept])
-    if max_error_mm is None:
+    if max_error_mm is None and F0.shape[0] >= _split().MIN_FACES and _split().REGIONS > 1:
+        from .. import warmup
+
+        warmup.load_decimation_kernels()  # first calls on this thread: numba's are not thread-safe
+        run = _split().split_run(V0, F0, locked, target, float(aggressiveness), Q0, _run, _defects)
+    elif max_error_mm is None:
         run = _run(V0, F0, locked, target, float(aggressiveness), Q0)
     else:
         # Output samples about one input edge apart (a voxel or so): as dense
@@ -1117,7 +1154,7 @@ def decimate(
         warnings.insert(0, f"decimation input is not closed, manifold and oriented ({d_in.boundary} open, "
                            f"{d_in.nonmanifold_edges} non-manifold, {d_in.misoriented} misoriented edges); "
                            "those edges are kept as they are")
-    d_out = _defects(run.F, run.V.shape[0]) if run.sweeps else _Defects(0, 0, 0, 0)
+    d_out = _defects(run.F, run.V.shape[0]) if run.sweeps and verify else _Defects(0, 0, 0, 0)
     torn = d_out != _Defects(0, 0, 0, 0) and not d_out.not_worse_than(_defects(F0, n0))
     if torn:
         # Never expected (every collapse is checked), never returned either.
@@ -1142,6 +1179,12 @@ def decimate(
     return result(V, F, vertex_map(run), run.sweeps, run.skipped, err, run)
 
 
+def _split():
+    from . import decimate_split
+
+    return decimate_split
+
+
 def cluster_quadrics(source: Mesh, vertex_map: np.ndarray, mesh: Mesh) -> np.ndarray:
     """The plane quadrics of ``source`` summed per vertex of ``mesh`` (for :func:`decimate`'s ``quadrics``).
 
@@ -1162,17 +1205,15 @@ def cluster_quadrics(source: Mesh, vertex_map: np.ndarray, mesh: Mesh) -> np.nda
 class _Run:
     """One decimation: the compacted mesh and which input vertices each vertex carries.
 
-    ``oid``: a vertex's id in the (compacted) input; ``head``/``tail``: the
-    linked list (through ``nxt0``) of input vertices merged into it; ``rep``:
-    input vertex -> output vertex.
+    ``oid``: a vertex's id in the (compacted) input (for a merged vertex,
+    one of its cluster's); ``single``: the vertex absorbed nothing (it has
+    not moved); ``rep``: input vertex -> output vertex.
     """
 
     V: np.ndarray
     F: np.ndarray
     oid: np.ndarray
-    head: np.ndarray
-    tail: np.ndarray
-    nxt0: np.ndarray
+    single: np.ndarray
     rep: np.ndarray
     defects_in: "_Defects"
     sweeps: int = 0
@@ -1181,7 +1222,7 @@ class _Run:
     @classmethod
     def identity(cls, V0, F0, defects_in) -> "_Run":
         ids = np.arange(V0.shape[0], dtype=np.int64)
-        return cls(V0, F0, ids, ids, ids, np.full(V0.shape[0], -1, np.int64), ids, defects_in)
+        return cls(V0, F0, ids, np.ones(V0.shape[0], dtype=bool), ids, defects_in)
 
 
 def _bounded_run(V0, F0, locked, target, n_in, agg, max_error, dev, Q0=None):
@@ -1220,25 +1261,33 @@ def _bounded_run(V0, F0, locked, target, n_in, agg, max_error, dev, Q0=None):
     return best
 
 
-def _run(V0, F0, frozen, target, agg, Q0=None) -> _Run:
-    """Run the collapse kernel on copies of the (compacted, centred) input.
+def min_face_n2(V0: np.ndarray) -> float:
+    """The kernel's ``min_n2`` for a mesh: 1000 times the area below which
+    :func:`mcube.topology.degenerate_faces` calls a face degenerate, squared twice."""
+    scale = largest_span(V0) if V0.shape[0] else 1.0
+    return (1e-9 * scale * scale) ** 2
+
+
+def _angles() -> tuple[float, float]:
+    return math.cos(math.radians(MAX_FOLD_DEG)) ** 2, math.cos(math.radians(MAX_TURN_DEG)) ** 2
+
+
+def _run(V0, F0, frozen, target, agg, Q0=None, min_n2=None) -> _Run:
+    """Decimate copies of the (compacted, centred) input to ``target`` faces.
 
     ``defects_in`` of the result: the input's edge defects (non-manifold
     vertices not counted).
     """
-    n0 = V0.shape[0]
-    V, F = V0.copy(), F0.copy()
-    head = np.arange(n0, dtype=np.int64)
-    tail = head.copy()
-    nxt0 = np.full(n0, -1, dtype=np.int64)
-    # 1000 times the area below which mcube.topology.degenerate_faces calls a face degenerate
-    scale = largest_span(V0) if n0 else 1.0
-    min_n2 = (1e-9 * scale * scale) ** 2
-    falive, reasons, sweeps, counts = _jit(_collapse_kernel)(
-        V, F, frozen, int(target), float(agg), MAX_SWEEPS,
-        math.cos(math.radians(MAX_FOLD_DEG)) ** 2, math.cos(math.radians(MAX_TURN_DEG)) ** 2, min_n2,
-        head, tail, nxt0, np.zeros((0, 10)) if Q0 is None else Q0,
-    )
+    c = Collapse(V0, F0, frozen, agg, Q0, min_n2)
+    for it in range(MAX_SWEEPS):
+        if c.alive <= target or not c.sweep(it, target):
+            break
+    return c.finish()
+
+
+def _finish(V, F, falive, reasons, sweeps, counts, head, tail, nxt0) -> _Run:
+    """The :class:`_Run` of a finished collapse state (working copies ``V``, ``F``)."""
+    n0 = V.shape[0]
     d_in = _Defects(*[int(c) for c in counts])
     if reasons[1:].any():
         log.debug("decimation refusals: locked %d, edge %d, link %d, border %d, turn %d, nan %d",
@@ -1250,7 +1299,49 @@ def _run(V0, F0, frozen, target, agg, Q0=None) -> _Run:
     oid = np.flatnonzero(used)
     h, t = head[used], tail[used]
     rep = _jit(_cluster_rep_kernel)(h, t, nxt0, n0)
-    return _Run(V[used], remap[Fk], oid, h, t, nxt0, rep, d_in, int(sweeps), int(reasons.sum()))
+    return _Run(V[used], remap[Fk], oid, h == t, rep, d_in, int(sweeps), int(reasons.sum()))
+
+
+class Collapse:
+    """One mesh's collapse state, swept one threshold at a time.
+
+    :func:`_run` sweeps one to its target; :mod:`mcube.stages.decimate_split`
+    drives several in step, each on its own thread (the sweeps release the
+    GIL). A sweep is one compiled call: 20-40 per decimation, so driving
+    them from Python costs well under a millisecond.
+    """
+
+    def __init__(self, V0, F0, frozen, agg, Q0=None, min_n2=None, copy=True):
+        _bind_helpers()
+        n0 = V0.shape[0]
+        self.V, self._F64 = (V0.copy(), F0.copy()) if copy else (V0, F0)  # worked on in place
+        self.head = np.arange(n0, dtype=np.int64)
+        self.tail = self.head.copy()
+        self.nxt0 = np.full(n0, -1, dtype=np.int64)
+        self.agg = float(agg)
+        self.min_n2 = min_face_n2(V0) if min_n2 is None else float(min_n2)
+        self.F, self.S, self.st, self.counts = _collapse_start_jit(
+            self.V, self._F64, frozen, np.zeros((0, 10)) if Q0 is None else Q0)
+        self.sweeps = 0
+
+    @property
+    def alive(self) -> int:
+        """Faces left."""
+        return int(self.st[3])
+
+    def sweep(self, it: int, stop_at: int) -> bool:
+        """Threshold sweep ``it``, stopping once ``stop_at`` faces are left; False: nothing more to do."""
+        self.sweeps = it + 1
+        return bool(_collapse_sweep_jit(it, self.agg, int(stop_at), self.V, self.F, self.S, self.st, *_angles(),
+                                        self.min_n2, self.head, self.tail, self.nxt0))
+
+    def finish(self) -> _Run:
+        """The result; the state is let go (a third of the input's size in memory, per face)."""
+        self._F64[:, :] = self.F
+        run = _finish(self.V, self._F64, self.S[2], self.S[9], self.sweeps, self.counts, self.head, self.tail,
+                      self.nxt0)
+        self.V = self.F = self._F64 = self.S = self.head = self.tail = self.nxt0 = None
+        return run
 
 
 @dataclass(frozen=True)
@@ -1289,7 +1380,7 @@ def _compact(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.n
 
 def _changed_faces(run: _Run, F0, n0):
     """Masks of the input faces and output faces that are not shared unchanged."""
-    single = run.head == run.tail  # vertices that absorbed nothing
+    single = run.single  # vertices that absorbed nothing
     untouched = np.zeros(n0, dtype=bool)
     untouched[run.oid[single]] = True
     a_faces = ~all_corners(untouched, F0)

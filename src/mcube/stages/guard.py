@@ -378,7 +378,9 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
         else:
             from .decimate import decimate
 
-            res = timed("decimate", decimate, smoothed, frozen=frozen if frozen.any() else None, **first_pass)
+            # verify=False: the check below finds any defect the decimator's own test would
+            res = timed("decimate", decimate, smoothed, frozen=frozen if frozen.any() else None, verify=False,
+                        **first_pass)
             out, vmap, dec_warnings, target = res.mesh, res.vertex_map, list(res.warnings), res.target_faces
         if warm is not None:  # before any parallel kernel of ours (see mcube.warmup)
             timed("decimate", warm.result)
@@ -514,7 +516,7 @@ def _top_up(sound: Mesh, vmap: np.ndarray, level: np.ndarray, specks: np.ndarray
     # The quadrics of the surface that was decimated (``source``), summed
     # per cluster: the top-up measures against it, not against ``sound``.
     res = decimate(sound, target_faces=max(target, sound.n_faces // 2), frozen=frozen if frozen.any() else None,
-                   quadrics=cluster_quadrics(source, vmap, sound))
+                   quadrics=cluster_quadrics(source, vmap, sound), verify=False)
     cand, cmap = res.mesh, res.vertex_map
     if cand.n_faces >= sound.n_faces:
         return _TopUp(None)

@@ -392,14 +392,16 @@ def _in_threads(kernel, chunks, *args, at: int):
     # The first call of a kernel (per process and argument types) loads or
     # compiles it; numba's dispatcher is not safe against two threads doing
     # that at once (seen: a RuntimeError in a batch worker on a fresh
-    # install), so that call runs alone, under a lock.
+    # install), so that call runs alone, under a lock - on one slab only, so
+    # the rest still runs in parallel (the three passes of a fresh process
+    # ran on one core before: extraction 0.33 s of the pancreas command).
     key = (kernel, tuple(getattr(x, "dtype", type(x)) for x in args))
     if key not in _READY:
         with _FIRST_CALL_LOCK:
             if key not in _READY:
-                kernel(*args[:at], chunks[0], *args[at:])
+                kernel(*args[:at], chunks[0][:1], *args[at:])
                 _READY.add(key)
-                chunks = chunks[1:]
+                chunks = ([chunks[0][1:]] if chunks[0].size > 1 else []) + list(chunks[1:])
     if not chunks:
         return
     if len(chunks) == 1:

@@ -1,0 +1,375 @@
+"""Decimation of a large mesh on several cores: slabs at once, then the seams between them.
+
+The collapse kernel of :mod:`mcube.stages.decimate` is serial by nature:
+every collapse changes what the next one sees. But a collapse only reads
+and writes the faces around its two ends, so collapses far apart do not
+interact. :func:`split_run` therefore
+
+1. cuts the faces into :data:`REGIONS` slabs of equal face count across the
+   mesh's longest axis (by face centroid); the vertices used by faces of
+   two slabs are the *seam*;
+2. sweeps the slabs on their own threads with the seam frozen, all with
+   the same error thresholds in step (fast-simplification's growing
+   threshold), until together they hold the target plus what the seam
+   would lose at that reduction (two faces per seam vertex); only the sweep
+   that gets there is shared out, in proportion to the faces each slab has
+   left;
+3. decimates a band around the seams (two rings of faces, everything
+   outside it frozen) down to the target, starting from the input's
+   quadrics summed per cluster (:func:`~mcube.stages.decimate.cluster_quadrics`),
+   so the band pass still measures against the input surface.
+
+Why the result is the serial decimation's, except along the seams: a slab
+vertex that is not on the seam has all its faces in that slab, so its
+collapses, their tests (link condition, folds, turns) and their error
+updates see only that slab's faces, exactly as in a serial run of the
+whole mesh with the seam frozen. No data is shared between threads and the
+result does not depend on their timing (nor on the number of cores: the
+slab count is fixed). The output is closed and manifold by the same
+per-collapse tests, and :func:`~mcube.stages.decimate.decimate` checks
+its topology as for any run.
+
+Measured on the smoothed pancreas bone (848 k faces, the specks frozen as
+the guard does, 2 cores; serial kernel -> slabs, one process each):
+
+=========  ===============  =====================  ==================  ================
+reduction  wall time        mean deviation (mm)    max deviation (mm)  crossing pairs
+=========  ===============  =====================  ==================  ================
+50 %       0.79 -> 0.62 s   0.01887 -> 0.01889     0.655 both          22 -> 22
+80 %       1.06 -> 0.63 s   0.0705 -> 0.0708       1.92 both           44 -> 51
+90 %       1.27 -> 0.82 s   0.1561 -> 0.1572       3.63 both           247 -> 219
+95 %       1.95 -> 1.11 s   0.725 -> 0.716         16.3 both           1374 -> 1353
+=========  ===============  =====================  ==================  ================
+
+The slabs first stopped at their share of the target each: slabs with
+more detail (or more specks, which stop at four faces) were then reduced
+further than the serial run would, and at 90 % the maximum deviation went
+from 3.6 to 9.7 mm. Sweeping in step fixed that. The band's share is what
+the seam vertices would lose at the overall reduction (two faces per
+vertex); the seam's input faces instead (three times as many) left the
+band with more to remove than it had.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from .._numba import njit, numba
+
+log = logging.getLogger("mcube")
+
+#: Slabs per decimation. Fixed, so the mesh is the same on any number of
+#: cores. Two, not more: each seam is a band decimated last, and on the
+#: smoothed pancreas bone at 90 % four slabs moved the mean deviation from
+#: the serial run's 0.1435 mm to 0.1448 mm (two: 0.1442 mm) for no gain on
+#: two cores (0.79 s either way, serial 1.27 s).
+REGIONS = 2
+#: Below this many faces the serial kernel is used (splitting would cost more than it saves).
+MIN_FACES = 200_000
+#: Rings of faces around the seam vertices that the band pass may decimate.
+BAND_RINGS = 2
+
+
+def split_run(V0, F0, locked, target, agg, Q0, run_one, defects):
+    """A :class:`~mcube.stages.decimate._Run` of ``V0``/``F0`` to ``target`` faces, slab by slab.
+
+    ``run_one(V, F, locked, target, agg, Q0, min_n2)`` is the serial run
+    (:func:`mcube.stages.decimate._run`), ``defects(F, n)`` the input's
+    topology counts; ``Q0`` is None or per-vertex quadrics.
+    """
+    from .decimate import MAX_SWEEPS, Collapse, _Run, _cluster_quadrics_kernel, _jit, min_face_n2
+
+    n0, m = V0.shape[0], F0.shape[0]
+    min_n2 = min_face_n2(V0)
+    lab = _face_slabs(V0, F0, REGIONS)
+    vmask = _vertex_slabs(F0, lab, n0)
+    seam = _popcount_gt1(vmask)
+    ratio = target / m
+    n_seam = int(seam.sum())
+    # The slabs stop short by what the seam would lose (a closed mesh has
+    # two faces per vertex): the band pass takes those.
+    goal = target + int(round(2 * n_seam * (1.0 - ratio)))
+    Qin = Q0 if Q0 is not None else np.zeros((0, 10))
+
+    def start(r):
+        ids, Vr, Fr, lockr, Qr = _slab_kernel(V0, F0, lab, vmask, r, locked, Qin)
+        return ids, Collapse(Vr, Fr, lockr, agg, Qr if Q0 is not None else None, min_n2, copy=False)
+
+    with ThreadPoolExecutor(max_workers=_workers(), thread_name_prefix="mcube-decimate") as pool:
+        slabs = list(pool.map(start, range(REGIONS)))
+        # The slabs sweep in step, with the same thresholds, so every part of
+        # the surface is reduced to the same error level as in one serial
+        # run; only the sweep that reaches the goal is shared out, in
+        # proportion to the faces each slab has left.
+        going = [True] * REGIONS
+        for it in range(MAX_SWEEPS):
+            alive = [c.alive for _, c in slabs]
+            total = sum(alive)
+            if total <= goal or not any(going):
+                break
+            stops = _shares(alive, total - goal)
+            todo = [r for r in range(REGIONS) if going[r]]
+            for r, more in zip(todo, pool.map(lambda r, it=it, stops=stops: slabs[r][1].sweep(it, stops[r]), todo)):
+                going[r] = more
+    counts = [c.counts for _, c in slabs]
+    runs = [(ids, c.finish()) for ids, c in slabs]  # (which lets go of the collapse states)
+    slabs = None
+    d_in = _input_defects(F0, n0, lab, seam, counts, defects)
+
+    # Merge: a seam vertex never moved nor merged, so it is one vertex in every slab's output.
+    seam_id = np.cumsum(seam) - 1
+    rep = np.full(n0, -1, dtype=np.int64)
+    parts_v, parts_f = [], []
+    next_id = n_seam
+    sweeps = skipped = 0
+    for ids, run in runs:
+        g = np.full(run.V.shape[0], -1, dtype=np.int64)
+        on_seam = seam[ids]
+        out = run.rep[on_seam]
+        ok = out >= 0
+        g[out[ok]] = seam_id[ids[on_seam][ok]]
+        new = g < 0
+        g[new] = next_id + np.arange(int(new.sum()))
+        next_id += int(new.sum())
+        hit = run.rep >= 0
+        rep[ids[hit]] = g[run.rep[hit]]
+        rep[ids[on_seam]] = seam_id[ids[on_seam]]
+        parts_v.append((g, run.V))
+        parts_f.append(g[run.F])
+        sweeps, skipped = max(sweeps, run.sweeps), skipped + run.skipped
+    VM = np.empty((next_id, 3))
+    VM[:n_seam] = V0[seam]
+    for g, V in parts_v:
+        VM[g] = V
+    FM = np.concatenate(parts_f)
+
+    excess = FM.shape[0] - target
+    if excess > 0:
+        core = np.zeros(next_id, dtype=bool)
+        core[:n_seam] = True
+        band_f, rim = _band_kernel(FM, core, next_id, BAND_RINGS)
+        FB = FM[band_f]
+        ids_b = np.flatnonzero(_used(FB, next_id))
+        loc = np.full(next_id, -1, dtype=np.int64)
+        loc[ids_b] = np.arange(ids_b.size)
+        frozen_m = np.zeros(next_id, dtype=bool)
+        frozen_m[rep[locked & (rep >= 0)]] = True
+        lock_b = rim[ids_b] | frozen_m[ids_b]
+        vmap_b = np.where(rep >= 0, loc[np.maximum(rep, 0)], -1)
+        if Q0 is None:
+            Qb = _jit(_cluster_quadrics_kernel)(V0, F0, vmap_b, ids_b.size)
+        else:
+            Qb = np.zeros((ids_b.size, 10))
+            members = np.flatnonzero(vmap_b >= 0)
+            np.add.at(Qb, vmap_b[members], Q0[members])
+        band = run_one(VM[ids_b], loc[FB], lock_b, max(FB.shape[0] - excess, 4), agg, Qb, min_n2)
+        log.debug("decimation in %d slabs: %d faces, %d seam vertices; band of %d faces -> %d in %d sweeps",
+                  REGIONS, FM.shape[0], n_seam, FB.shape[0], band.F.shape[0], band.sweeps)
+        sweeps, skipped = sweeps + band.sweeps, skipped + band.skipped
+        # Band output vertices: the frozen ones are the merged mesh's own, the rest new.
+        gb = np.where(lock_b[band.oid] & band.single, ids_b[band.oid], -1)
+        new = gb < 0
+        gb[new] = next_id + np.arange(int(new.sum()))
+        VM = np.concatenate([VM, band.V[new]])
+        FM = np.concatenate([FM[~band_f], gb[band.F]])
+        # merged vertex -> final vertex
+        to_final = np.arange(next_id, dtype=np.int64)
+        inner = ids_b[~lock_b]
+        to_final[inner] = gb[band.rep[loc[inner]]]
+        rep = np.where(rep >= 0, to_final[np.maximum(rep, 0)], -1)
+    # compact: vertices the band pass merged away are unused now
+    used = _used(FM, VM.shape[0])
+    remap = np.where(used, np.cumsum(used) - 1, -1)
+    V, F = VM[used], remap[FM]
+    rep = np.where(rep >= 0, remap[np.maximum(rep, 0)], -1)
+    size = np.bincount(rep[rep >= 0], minlength=V.shape[0])
+    oid = np.full(V.shape[0], -1, dtype=np.int64)
+    hit = np.flatnonzero(rep >= 0)
+    oid[rep[hit]] = hit
+    return _Run(V, F, oid, size == 1, rep, d_in, sweeps, skipped)
+
+
+def load_kernels() -> None:
+    """Load this module's compiled kernels (first calls, on the caller's thread)."""
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]], dtype=np.int64)
+    from .decimate import Collapse
+
+    lab = _face_slabs(V, F, 2)
+    vmask = _vertex_slabs(F, lab, 4)
+    _slab_kernel(V, F, lab, vmask, 0, np.zeros(4, dtype=bool), np.zeros((0, 10)))
+    c = Collapse(V, F, np.zeros(4, dtype=bool), 7.0)
+    c.sweep(0, 4)
+    c.finish()
+    _band_kernel(F, _popcount_gt1(vmask), 4, BAND_RINGS)
+    _seam_half_edges(F, _popcount_gt1(vmask), lab)
+
+
+def _input_defects(F0, n0, lab, seam, slab_counts, defects):
+    """The input's edge defects, from the slabs' own counts where that is exact.
+
+    A slab sees every edge of the input once, except the edges cut by the
+    seam: an edge between two seam vertices whose two faces lie in
+    different slabs is open in both. So the input is closed, manifold and
+    oriented exactly when no slab has a non-manifold or misoriented edge,
+    every edge between seam vertices has one face each way round, and the
+    slabs' open edges are twice the cut ones. Otherwise (rare: decimation
+    inputs are mostly closed surfaces) the whole input is counted.
+    """
+    from .decimate import _Defects
+
+    counts = np.sum(np.array(slab_counts, dtype=np.int64), axis=0)
+    if counts[1] == 0 and counts[2] == 0:
+        a, b, r = _seam_half_edges(F0, seam, lab)
+        key = np.minimum(a, b) * np.int64(n0) + np.maximum(a, b)
+        order = np.argsort(key, kind="stable")
+        key, fwd, r = key[order], (a < b)[order], r[order]
+        if key.size % 2 == 0 and (key[0::2] == key[1::2]).all() and (fwd[0::2] != fwd[1::2]).all() \
+                and (key.size < 4 or (key[2::2] != key[1:-1:2]).all()):
+            cut = int(np.count_nonzero(r[0::2] != r[1::2]))
+            if counts[0] == 2 * cut:
+                return _Defects(0, 0, 0, 0)
+    return defects(F0, n0)
+
+
+@njit(cache=True, nogil=True)
+def _seam_half_edges(F, seam, lab):  # pragma: no cover - compiled
+    """The directed edges between two seam vertices, with the slab of their face."""
+    k = 0
+    for f in range(F.shape[0]):
+        for j in range(3):
+            if seam[F[f, j]] and seam[F[f, (j + 1) % 3]]:
+                k += 1
+    a = np.empty(k, np.int64)
+    b = np.empty(k, np.int64)
+    r = np.empty(k, np.int64)
+    k = 0
+    for f in range(F.shape[0]):
+        for j in range(3):
+            if seam[F[f, j]] and seam[F[f, (j + 1) % 3]]:
+                a[k], b[k], r[k] = F[f, j], F[f, (j + 1) % 3], lab[f]
+                k += 1
+    return a, b, r
+
+
+def _shares(alive: list[int], excess: int) -> list[int]:
+    """Face counts to stop at, removing ``excess`` faces in proportion to ``alive`` (largest remainders)."""
+    total = sum(alive)
+    want = [excess * a / total for a in alive]
+    take = [int(math.floor(w)) for w in want]
+    for r in sorted(range(len(alive)), key=lambda r: take[r] - want[r])[:excess - sum(take)]:
+        take[r] += 1
+    return [a - t for a, t in zip(alive, take)]
+
+
+def _workers() -> int:
+    """Threads for the slabs: numba's thread count (what a batch worker is given), at most one per slab."""
+    return max(1, min(REGIONS, int(numba.config.NUMBA_NUM_THREADS)))
+
+
+def _face_slabs(V, F, k):
+    """Slab of each face: ``k`` equal-count slabs of face centroids along the longest axis."""
+    span = [float(np.ptp(V[:, a])) if V.shape[0] else 0.0 for a in range(3)]
+    axis = int(np.argmax(span))
+    x = V[:, axis]
+    c = x[F[:, 0]] + x[F[:, 1]] + x[F[:, 2]]
+    # quantiles of a strided sample: balanced to a fraction of a percent, 20x cheaper than sorting all
+    step = max(1, c.shape[0] // 65536)
+    sample = np.sort(c[::step])
+    cuts = sample[[int(math.floor(i * sample.size / k)) for i in range(1, k)]]
+    return np.searchsorted(cuts, c, side="right").astype(np.int64)
+
+
+def _any_corner(mask, F):
+    return mask[F[:, 0]] | mask[F[:, 1]] | mask[F[:, 2]]
+
+
+def _used(F, n):
+    used = np.zeros(n, dtype=bool)
+    used[F.ravel()] = True
+    return used
+
+
+def _popcount_gt1(vmask):
+    """More than one slab bit set (the seam)."""
+    return (vmask & (vmask - np.uint32(1))) != 0
+
+
+@njit(cache=True, nogil=True)
+def _vertex_slabs(F, lab, n):  # pragma: no cover - compiled
+    """Per vertex, one bit per slab using it."""
+    vmask = np.zeros(n, np.uint32)
+    for f in range(F.shape[0]):
+        bit = np.uint32(1) << np.uint32(lab[f])
+        for j in range(3):
+            vmask[F[f, j]] |= bit
+    return vmask
+
+
+@njit(cache=True, nogil=True)
+def _slab_kernel(V, F, lab, vmask, r, locked, Q0):  # pragma: no cover - compiled
+    """Slab ``r`` as a mesh of its own: ``(ids, V, F, locked, Q0)``, the seam locked."""
+    n = V.shape[0]
+    bit = np.uint32(1) << np.uint32(r)
+    loc = np.full(n, -1, np.int64)
+    k = 0
+    for v in range(n):
+        if vmask[v] & bit:
+            loc[v] = k
+            k += 1
+    ids = np.empty(k, np.int64)
+    Vr = np.empty((k, 3))
+    lockr = np.empty(k, np.bool_)
+    with_q = Q0.shape[0] == n
+    Qr = np.empty((k if with_q else 0, 10))
+    for v in range(n):
+        i = loc[v]
+        if i >= 0:
+            ids[i] = v
+            Vr[i, 0], Vr[i, 1], Vr[i, 2] = V[v, 0], V[v, 1], V[v, 2]
+            lockr[i] = locked[v] or vmask[v] != bit
+            if with_q:
+                for c in range(10):
+                    Qr[i, c] = Q0[v, c]
+    mr = 0
+    for f in range(F.shape[0]):
+        if lab[f] == r:
+            mr += 1
+    Fr = np.empty((mr, 3), np.int64)
+    j = 0
+    for f in range(F.shape[0]):
+        if lab[f] == r:
+            Fr[j, 0], Fr[j, 1], Fr[j, 2] = loc[F[f, 0]], loc[F[f, 1]], loc[F[f, 2]]
+            j += 1
+    return ids, Vr, Fr, lockr, Qr
+
+
+@njit(cache=True, nogil=True)
+def _band_kernel(F, core, n, rings):  # pragma: no cover - compiled
+    """Faces within ``rings`` rings of the ``core`` vertices, and the band's rim.
+
+    The rim is the band's vertices that a face outside the band also uses:
+    they stay where they are, so the band fits back into the rest.
+    """
+    m = F.shape[0]
+    near = core.copy()
+    band = np.zeros(m, np.bool_)
+    for _ in range(rings):
+        for f in range(m):
+            if near[F[f, 0]] or near[F[f, 1]] or near[F[f, 2]]:
+                band[f] = True
+        for f in range(m):
+            if band[f]:
+                near[F[f, 0]] = True
+                near[F[f, 1]] = True
+                near[F[f, 2]] = True
+    rim = np.zeros(n, np.bool_)
+    for f in range(m):
+        if not band[f]:
+            rim[F[f, 0]] = True
+            rim[F[f, 1]] = True
+            rim[F[f, 2]] = True
+    return band, rim
