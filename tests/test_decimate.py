@@ -193,7 +193,12 @@ def test_decimate_never_returns_a_broken_mesh(monkeypatch):
     assert any("stopped at 0.0%" in w for w in res.warnings)
 
 
-def test_decimate_open_and_nonmanifold_input_gets_no_worse():
+@pytest.mark.parametrize("slabs", [False, True], ids=["serial", "slabs"])
+def test_decimate_open_and_nonmanifold_input_gets_no_worse(slabs, monkeypatch):
+    if slabs:  # the threaded path of large meshes (mcube.stages.decimate_split), on this small one
+        from mcube.stages import decimate_split
+
+        monkeypatch.setattr(decimate_split, "MIN_FACES", 1000)
     m = DECIMATION_CASES["sphere"]()
     keep = m.vertices[m.faces].mean(axis=1)[:, 2] < 8.0  # cut the cap off: an open bowl
     bowl = clean._subset(m, keep)

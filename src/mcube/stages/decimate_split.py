@@ -67,8 +67,10 @@ log = logging.getLogger("mcube")
 #: the serial run's 0.1435 mm to 0.1448 mm (two: 0.1442 mm) for no gain on
 #: two cores (0.79 s either way, serial 1.27 s).
 REGIONS = 2
-#: Below this many faces the serial kernel is used (splitting would cost more than it saves).
-MIN_FACES = 200_000
+#: Below this many faces the serial kernel is used. Measured at 50 %, 2 cores,
+#: shells of the pancreas bone: 48 k faces 0.027 s serial, 0.029 s in slabs;
+#: 97 k 0.064 -> 0.048 s; 690 k 0.59 -> 0.38 s.
+MIN_FACES = 100_000
 #: Rings of faces around the seam vertices that the band pass may decimate.
 BAND_RINGS = 2
 
@@ -114,8 +116,9 @@ def split_run(V0, F0, locked, target, agg, Q0, run_one, defects):
             todo = [r for r in range(REGIONS) if going[r]]
             for r, more in zip(todo, pool.map(lambda r, it=it, stops=stops: slabs[r][1].sweep(it, stops[r]), todo)):
                 going[r] = more
-    counts = [c.counts for _, c in slabs]
-    runs = [(ids, c.finish()) for ids, c in slabs]  # (which lets go of the collapse states)
+        counts = [c.counts for _, c in slabs]
+        # (finishing lets go of the collapse states)
+        runs = list(pool.map(lambda slab: (slab[0], slab[1].finish()), slabs))
     slabs = None
     d_in = _input_defects(F0, n0, lab, seam, counts, defects)
 
