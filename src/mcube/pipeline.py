@@ -127,7 +127,7 @@ def process_mesh(mesh: Mesh, opts: ExtractOptions, *, label_map: bool = False) -
 
     def prepare_reference():
         # The reference's half of the deviation measurement depends on it
-        # alone: prepared on the core that decimation (serial) leaves idle.
+        # alone: prepared in a thread while decimation runs (see mcube.warmup).
         nonlocal prepared
         from .stages.deviation import prepare_in_background
 

@@ -1,12 +1,15 @@
-"""Load compiled kernels ahead of their first use, on the core decimation leaves idle.
+"""Load compiled kernels ahead of their first use, while decimation runs.
 
 numba loads a cached kernel on its first call in each process: 4-13 ms per
 kernel, about 0.13 s for the twenty that the print-readiness check and the
 deviation's query side need. The guarded stages only reach them after
-decimation, whose collapse kernel runs on one core with the GIL released.
-So :func:`start` loads them in a thread while decimation runs, by checking
-and measuring a tiny solid through the same code paths (the same argument
-types, so the same compiled versions).
+decimation, whose kernels release the GIL and leave CPU to spare (one core
+for a small mesh; a large one is decimated on two threads that wait for
+each other at every sweep). So :func:`start` loads them in a thread while
+decimation runs, by checking and measuring a tiny solid through the same
+code paths (the same argument types, so the same compiled versions).
+Measured on the pancreas command, with the deviation's reference half
+prepared the same way: 3.20 s, against 3.33 s with both done afterwards.
 
 The caller must :meth:`Future.result` the returned future before it calls
 a parallel kernel itself: some threading layers (numba's ``workqueue``) do

@@ -12,7 +12,7 @@ Measured on the 847 k-face bone surface of ../shared/data/ct-pancreas at iso
 300 (closed and manifold going in): 438 non-manifold edges at 50 %
 reduction, 1775 at 90 %.
 
-Here the same sweeps run in one numba kernel on our own connectivity, and
+Here the same sweeps run in numba kernels on our own connectivity, and
 every collapse must pass, besides fast-simplification's fold and sliver
 tests (each moved face within ~78 degrees of its original normal, no angle
 at the new vertex under ~2.6 degrees):
@@ -28,7 +28,8 @@ at the new vertex under ~2.6 degrees):
 * frozen vertices (and the ends of non-manifold input edges) never move.
 
 When nothing is refused the result is fast-simplification's, vertex for
-vertex. Refused collapses simply wait for a later sweep (the threshold keeps
+vertex (on one thread: large meshes differ along the seam of their slabs,
+see below). Refused collapses simply wait for a later sweep (the threshold keeps
 growing), so the target is met unless no legal collapse is left; a refused
 edge is not tried again until a collapse changes something around it (the
 outcome would be the same). Tetrahedral specks are set aside for good. The output

@@ -137,7 +137,7 @@ class PreparedSurface:
     """One side of a measurement made ready: Morton-ordered, per-face figures, nearest-triangle grid.
 
     Everything here depends on that mesh alone, so the pipeline prepares the
-    reference surface on the idle core while decimation (one core) runs.
+    reference surface in a thread while decimation runs (:mod:`mcube.warmup`).
     """
 
     def __init__(self, mesh: Mesh, max_samples: int = 500_000):

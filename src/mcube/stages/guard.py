@@ -312,8 +312,9 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
     max_rounds : int
         Repair rounds before falling back to the input surface.
     while_decimating : callable, optional
-        Called once, right before the decimation starts: decimation runs on
-        one core, so a caller can start background work on the other then.
+        Called once, right before the decimation starts: decimation leaves
+        CPU to spare (:mod:`mcube.warmup`), so a caller can start background
+        work then.
     warm_deviation : bool
         Also load the deviation's kernels during the decimation (the caller
         measures it next); the check's are always loaded then
@@ -388,9 +389,9 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
         return out, vmap, timed("check", check_mesh, out, locate=True)
 
     if decimation is not None:
-        # The collapse kernel runs on one core without the GIL: load the
-        # check's (and deviation's) compiled kernels meanwhile, once the
-        # decimation's own are in (numba loads one kernel at a time).
+        # The collapse kernels run without the GIL and leave CPU to spare:
+        # load the check's (and deviation's) compiled kernels meanwhile, once
+        # the decimation's own are in (numba loads one kernel at a time).
         from .. import warmup
 
         warmup.load_decimation_kernels()
