@@ -203,6 +203,12 @@ def test_small_meshes_stay_on_the_serial_kernel(bumpy_torus):
     assert _digest(dec.decimate(m, reduction=0.5)) == _digest(_serial(m, reduction=0.5))
 
 
+def test_an_empty_slab_falls_back_to_the_serial_kernel(bumpy_torus, slabs):
+    m = bumpy_torus
+    slabs.setattr(split, "_face_slabs", lambda V, F, k: np.zeros(F.shape[0], dtype=np.int64))
+    assert _digest(dec.decimate(m, reduction=0.5)) == _digest(_serial(m, reduction=0.5))
+
+
 def test_shares_remove_exactly_the_excess():
     assert split._shares([100, 300], 40) == [90, 270]
     stops = split._shares([7, 7, 7], 10)

@@ -87,6 +87,8 @@ def split_run(V0, F0, locked, target, agg, Q0, run_one, defects):
     n0, m = V0.shape[0], F0.shape[0]
     min_n2 = min_face_n2(V0)
     lab = _face_slabs(V0, F0, REGIONS)
+    if np.bincount(lab, minlength=REGIONS).min() == 0:  # (centroids all on one side of a cut)
+        return run_one(V0, F0, locked, target, agg, Q0, min_n2)
     vmask = _vertex_slabs(F0, lab, n0)
     seam = _popcount_gt1(vmask)
     ratio = target / m
@@ -181,7 +183,8 @@ def split_run(V0, F0, locked, target, agg, Q0, run_one, defects):
         # merged vertex -> final vertex
         to_final = np.arange(next_id, dtype=np.int64)
         inner = ids_b[~lock_b]
-        to_final[inner] = gb[band.rep[loc[inner]]]
+        r = band.rep[loc[inner]]
+        to_final[inner] = np.where(r >= 0, gb[np.maximum(r, 0)], -1)
         rep = np.where(rep >= 0, to_final[np.maximum(rep, 0)], -1)
     # compact: vertices the band pass merged away are unused now
     used = _used(FM, VM.shape[0])
@@ -284,10 +287,6 @@ def _face_slabs(V, F, k):
     sample = np.sort(c[::step])
     cuts = sample[[int(math.floor(i * sample.size / k)) for i in range(1, k)]]
     return np.searchsorted(cuts, c, side="right").astype(np.int64)
-
-
-def _any_corner(mask, F):
-    return mask[F[:, 0]] | mask[F[:, 1]] | mask[F[:, 2]]
 
 
 def _used(F, n):
