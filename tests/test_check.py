@@ -502,3 +502,24 @@ def test_million_face_timing():
     print(f"\ncheck_mesh: {mesh.n_faces} faces in {dt:.2f} s wall, {cpu:.2f} s CPU; problems: {res.problems}")
     assert mesh.n_faces > 900_000 and res.self_intersections == 0
     assert dt < 30.0
+
+
+def test_any_tree_order_gives_the_same_check():
+    """check_mesh(tree_order=...) only changes the search tree: same pairs, cavities and verdict; bad orders ignored."""
+    from mcube.warmup import tiny_solid
+
+    solid = tiny_solid()  # an octahedron with an octahedral cavity
+    v, f = solid.vertices, solid.faces
+    crossing = Mesh(np.concatenate([v, v[:6] + [1.5, 0.3, 0.2]]), np.concatenate([f, f[:8] + len(v)]))
+    ref = check_mesh(crossing, locate=True)
+    assert ref.self_intersections > 0 and ref.cavities == 1
+    rng = np.random.default_rng(7)
+    m = crossing.n_faces
+    dup = np.arange(m)
+    dup[1] = 0
+    for order in (rng.permutation(m), np.arange(m)[::-1], dup, np.arange(m - 1), np.arange(m) + 1):
+        got = check_mesh(crossing, locate=True, tree_order=order)
+        assert np.array_equal(got.intersecting_pairs, ref.intersecting_pairs)
+        assert (got.problems, got.cavities, got.inverted_shells) == (ref.problems, ref.cavities, ref.inverted_shells)
+        assert np.array_equal(got.bad_faces, ref.bad_faces)
+    assert np.array_equal(check_mesh(crossing, locate=True, tree_order=dup).tree_order, ref.tree_order)

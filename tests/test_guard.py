@@ -155,6 +155,13 @@ def test_incremental_check_matches_full(sphere):
     assert inc.self_intersections == full.self_intersections == first.self_intersections
     assert np.array_equal(inc.intersecting_pairs, full.intersecting_pairs)
     assert inc.problems == full.problems
+    # The guard's way: the first check's tree order carried through the splice (no kd-ordering).
+    order = guard._tree_order(first, sp)
+    assert np.array_equal(np.sort(order), np.arange(sp.mesh.n_faces))
+    hinted = check_mesh(sp.mesh, locate=True, changed=sp.changed,
+                        known_pairs=guard._known_pairs(first, sp.kept_faces), tree_order=order)
+    assert np.array_equal(hinted.tree_order, order)
+    assert np.array_equal(hinted.intersecting_pairs, full.intersecting_pairs) and hinted.problems == full.problems
 
 
 def test_input_defects_are_not_chased(sphere):

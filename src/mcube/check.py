@@ -70,13 +70,24 @@ class CheckResult:
         return d
 
 
+def _is_permutation(order, m: int) -> bool:
+    if order is None or len(order) != m:
+        return False
+    order = np.asarray(order)
+    if order.size and (order.min() < 0 or order.max() >= m):
+        return False
+    seen = np.zeros(m, dtype=bool)
+    seen[order] = True
+    return bool(seen.all())
+
+
 def _plural(n: int, one: str, many: str | None = None) -> str:
     return f"{n} {one if n == 1 else (many or one + 's')}"
 
 
 def check_mesh(mesh: Mesh | list[Mesh], *, intersections: bool = True, locate: bool = False,
-               changed: np.ndarray | None = None, known_pairs: np.ndarray | None = None
-               ) -> CheckResult | list[CheckResult]:
+               changed: np.ndarray | None = None, known_pairs: np.ndarray | None = None,
+               tree_order: np.ndarray | None = None) -> CheckResult | list[CheckResult]:
     """Check a mesh (or each body of a multi-body file) for print-readiness.
 
     Parameters
@@ -95,6 +106,12 @@ def check_mesh(mesh: Mesh | list[Mesh], *, intersections: bool = True, locate: b
         intersecting pairs among the other faces (current face indices, from
         an earlier check's ``intersecting_pairs``). Only pairs involving a
         changed face are searched for; everything else is checked in full.
+    tree_order : ndarray of int, optional
+        A face order for the search tree (a permutation of the faces), e.g.
+        an earlier check's ``tree_order`` carried through a local edit: it
+        saves the kd-ordering (0.09 s on 424 k faces). The result is the same
+        for any order; a wrong one (not a permutation) is ignored. With
+        ``locate``, the order used is returned as ``tree_order``.
 
     Returns
     -------
@@ -105,14 +122,15 @@ def check_mesh(mesh: Mesh | list[Mesh], *, intersections: bool = True, locate: b
     t0 = time.perf_counter()
     if (changed is None) != (known_pairs is None):
         raise ValueError("changed and known_pairs go together")
-    res = _check(mesh, intersections, locate, changed, known_pairs)
+    res = _check(mesh, intersections, locate, changed, known_pairs, tree_order)
     res.name = mesh.name
     res.print_ready = not res.problems
     res.seconds = round(time.perf_counter() - t0, 4)
     return res
 
 
-def _check(mesh: Mesh, intersections: bool, locate: bool = False, changed=None, known_pairs=None) -> CheckResult:
+def _check(mesh: Mesh, intersections: bool, locate: bool = False, changed=None, known_pairs=None,
+           tree_order=None) -> CheckResult:
     from .selfintersect import TriangleBVH, canonical_vertex_ids, count_self_intersections, self_intersections
 
     v = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
@@ -175,11 +193,15 @@ def _check(mesh: Mesh, intersections: bool, locate: bool = False, changed=None, 
     n_shells, shell_of_face = _face_components_kernel(f, nv)
     res.shells = int(n_shells)
     bvh = None
+    if intersections and (locate or changed is not None):
+        # One tree for the cavity test and the intersection test, its order returned for the next check.
+        bvh = TriangleBVH(v, f, order=tree_order if _is_permutation(tree_order, m) else None)
+        res.tree_order = bvh.order
     candidates = _closed_negative_shells(vol6, shell_of_face, n_shells, topo.open_face)
     if candidates.size:
         inverted, cavities = candidates.size, 0
         if n_shells > 1:
-            bvh = TriangleBVH(v, f)  # shared by the cavity test and the self-intersection test
+            bvh = bvh if bvh is not None else TriangleBVH(v, f)  # shared by the cavity test and the self-intersection test
             cavities = _count_cavities(v, f, area2, shell_of_face, n_shells, candidates, bvh, finite, o)
             inverted -= cavities
         res.inverted_shells, res.cavities = inverted, cavities

@@ -286,7 +286,9 @@ class TriangleBVH:
     Attributes
     ----------
     order : ndarray (M,)
-        Sorted position -> original face index.
+        Sorted position -> original face index. Given to the constructor
+        (a permutation of the faces), it replaces the kd-ordering: the
+        guard passes the previous check's order after a local edit.
     faces : ndarray (M, 3)
         Faces in sorted order.
     tri_box : ndarray (M, 6)
@@ -298,13 +300,15 @@ class TriangleBVH:
         ``log2(P)``.
     """
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, order: np.ndarray | None = None):
         v = np.ascontiguousarray(vertices, dtype=np.float64).reshape(-1, 3)
         f = _checked_faces(faces, v.shape[0])
         lo, hi, rows = _boxes_and_centroids(v, f)
         n_leaves = max(1, -(-f.shape[0] // LEAF))
         self.log2_leaves = int(n_leaves - 1).bit_length()
-        self.order = _kd_order(rows, self.log2_leaves)
+        # ``order``: a face order to use instead of the kd-ordering (any
+        # permutation gives a correct tree; a near-kd one a fast tree).
+        self.order = _kd_order(rows, self.log2_leaves) if order is None else np.ascontiguousarray(order, np.int64)
         self.faces, self.tri_box, self.node_box = _build_nodes(lo, hi, f, self.order, self.log2_leaves)
         self.vertices = v
 

@@ -263,6 +263,20 @@ def _known_pairs(chk, kept_faces: np.ndarray) -> np.ndarray:
     return np.sort(p[(p >= 0).all(axis=1)], axis=1)
 
 
+def _tree_order(chk, sp: "_Splice"):
+    """The earlier check's search-tree order carried through a splice: kept faces where they were, new ones last.
+
+    Spares the incremental check the kd-ordering of the whole mesh (0.09 s
+    on the pancreas bone); the new faces are a few local patches, so the
+    tree stays tight.
+    """
+    old = getattr(chk, "tree_order", None)
+    if old is None:
+        return None
+    pos = sp.kept_faces[old]
+    return np.concatenate([pos[pos >= 0], np.flatnonzero(sp.changed)])
+
+
 def _edge_defects(chk) -> tuple:
     return (chk.boundary_edges, chk.nonmanifold_edges, chk.nonmanifold_vertices, chk.misoriented_edges,
             chk.duplicate_faces)
@@ -428,7 +442,7 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
         level[sp.split & (level == 0)] = 1
         timer["decimate" if decimation is not None else "smooth"] += time.perf_counter() - t0
         new_chk = timed("check", check_mesh, sp.mesh, locate=True, changed=sp.changed,
-                        known_pairs=_known_pairs(chk, sp.kept_faces))
+                        known_pairs=_known_pairs(chk, sp.kept_faces), tree_order=_tree_order(chk, sp))
         log.debug("guard round %d: %s around %d vertices -> %d vertices out of the decimation, %d put back -> %s",
                   rounds, "; ".join(chk.problems), int(region.sum()), int(np.count_nonzero(level == 1)),
                   int(np.count_nonzero(level == 2)), "; ".join(new_chk.problems) or "print-ready")
@@ -529,7 +543,8 @@ def _top_up(sound: Mesh, vmap: np.ndarray, level: np.ndarray, specks: np.ndarray
         if region is None:
             break
         sp = splice(sound, cand, cmap, region)
-        new = check(sp.mesh, locate=True, changed=sp.changed, known_pairs=_known_pairs(chk, sp.kept_faces))
+        new = check(sp.mesh, locate=True, changed=sp.changed, known_pairs=_known_pairs(chk, sp.kept_faces),
+                    tree_order=_tree_order(chk, sp))
         if not _no_worse_edges(new, chk):
             break
         cand, cmap, chk = sp.mesh, sp.vertex_map, new
