@@ -39,8 +39,8 @@ returned (the input is, with a warning).
 Meshes of :data:`~mcube.stages.decimate_split.MIN_FACES` faces and more are
 decimated in two slabs at once, with the same sweeps in step, then the band
 along their seam (:mod:`mcube.stages.decimate_split`): on the smoothed
-pancreas bone (848 k faces, 2 cores) 0.79 -> 0.57 s at 50 % and 1.27 ->
-0.80 s at 90 %, the same maximum deviation and the mean within 0.5 % of the
+pancreas bone (848 k faces, 2 cores) 0.79 -> 0.62 s at 50 % and 1.27 ->
+0.82 s at 90 %, the same maximum deviation and the mean within 1 % of the
 serial run's. Smaller meshes take the serial kernel alone.
 
 ``max_error_mm`` bisects on the face count (the collapse order does not
@@ -199,6 +199,20 @@ def _plane(V, F, f):  # pragma: no cover - compiled
     return a, b, c, -(a * V[i, 0] + b * V[i, 1] + c * V[i, 2])
 
 
+def _add_plane(Q, v, a, b, c, d):  # pragma: no cover - compiled
+    """Add the plane ``ax + by + cz + d = 0``'s quadric to vertex ``v``'s (fast-simplification's term order)."""
+    Q[v, 0] += a * a
+    Q[v, 1] += a * b
+    Q[v, 2] += a * c
+    Q[v, 3] += a * d
+    Q[v, 4] += b * b
+    Q[v, 5] += b * c
+    Q[v, 6] += b * d
+    Q[v, 7] += c * c
+    Q[v, 8] += c * d
+    Q[v, 9] += d * d
+
+
 def _cluster_quadrics_kernel(V, F, vmap, n_out):  # pragma: no cover - compiled
     """Each face's plane quadric added to the images ``vmap`` of its corners, in face order."""
     Q = np.zeros((n_out, 10))
@@ -210,16 +224,7 @@ def _cluster_quadrics_kernel(V, F, vmap, n_out):  # pragma: no cover - compiled
             v = vmap[F[f, q]]
             if v < 0:
                 continue
-            Q[v, 0] += a * a
-            Q[v, 1] += a * b
-            Q[v, 2] += a * c
-            Q[v, 3] += a * d
-            Q[v, 4] += b * b
-            Q[v, 5] += b * c
-            Q[v, 6] += b * d
-            Q[v, 7] += c * c
-            Q[v, 8] += c * d
-            Q[v, 9] += d * d
+            _add_plane_jit(Q, v, a, b, c, d)
     return Q
 
 
@@ -257,16 +262,7 @@ def _init_kernel(V, F, frozen, cap, Q0):  # pragma: no cover - compiled
         for r in range(vstart[v], vstart[v] + vcount[v]):
             f = refs[r] >> 2
             a, b, c, d = err[f, 4], err[f, 5], err[f, 6], D[f]
-            Q[v, 0] += a * a
-            Q[v, 1] += a * b
-            Q[v, 2] += a * c
-            Q[v, 3] += a * d
-            Q[v, 4] += b * b
-            Q[v, 5] += b * c
-            Q[v, 6] += b * d
-            Q[v, 7] += c * c
-            Q[v, 8] += c * d
-            Q[v, 9] += d * d
+            _add_plane_jit(Q, v, a, b, c, d)
     if Q0.shape[0] == n:
         Q[:, :] = Q0
     # Edge errors, each edge computed once (at its lower end, where both of
@@ -732,6 +728,7 @@ def _jit(fn):
 #: these are bound (by :func:`_jit`) before any kernel is built.
 _closest_sq_jit = None
 _plane_jit = None
+_add_plane_jit = None
 _edge_error_jit = None
 _build_refs_jit = None
 _init_kernel_jit = None
@@ -741,7 +738,8 @@ _collapse_sweep_jit = None
 
 
 def _bind_helpers():
-    global _closest_sq_jit, _plane_jit, _edge_error_jit, _build_refs_jit, _init_kernel_jit, _ring_topology_jit
+    global _closest_sq_jit, _plane_jit, _add_plane_jit, _edge_error_jit, _build_refs_jit, _init_kernel_jit
+    global _ring_topology_jit
     global _collapse_start_jit, _collapse_sweep_jit
     if _edge_error_jit is None:
         from .._numba import numba
@@ -752,6 +750,7 @@ def _bind_helpers():
         _closest_sq_jit = _closest_sq
 
         _plane_jit = numba.njit(cache=True, inline="always")(_plane)
+        _add_plane_jit = numba.njit(cache=True, inline="always")(_add_plane)
         _edge_error_jit = numba.njit(cache=True, inline="always")(_edge_error)
         _build_refs_jit = numba.njit(cache=True)(_build_refs)
         _ring_topology_jit = numba.njit(cache=True)(_ring_topology)
@@ -1131,11 +1130,12 @@ def decimate(
         if quadrics.shape != (mesh.n_vertices, 10):
             raise UsageError(f"quadrics must have shape ({mesh.n_vertices}, 10), got {quadrics.shape}")
         Q0 = np.ascontiguousarray(quadrics[kept])
-    if max_error_mm is None and F0.shape[0] >= _split().MIN_FACES and _split().REGIONS > 1:
+    split = _split()
+    if max_error_mm is None and F0.shape[0] >= split.MIN_FACES and split.REGIONS > 1:
         from .. import warmup
 
         warmup.load_decimation_kernels()  # first calls on this thread: numba's are not thread-safe
-        run = _split().split_run(V0, F0, locked, target, float(aggressiveness), Q0, _run, _defects)
+        run = split.split_run(V0, F0, locked, target, float(aggressiveness), Q0, _run, _defects)
     elif max_error_mm is None:
         run = _run(V0, F0, locked, target, float(aggressiveness), Q0)
     else:

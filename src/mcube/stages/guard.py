@@ -263,6 +263,11 @@ def _known_pairs(chk, kept_faces: np.ndarray) -> np.ndarray:
     return np.sort(p[(p >= 0).all(axis=1)], axis=1)
 
 
+def _misses(n_faces: int, goal: int) -> bool:
+    """More than 1 % (and two faces) above the face goal."""
+    return n_faces > 1.01 * goal + 2
+
+
 def _tree_order(chk, sp: "_Splice"):
     """The earlier check's search-tree order carried through a splice: kept faces where they were, new ones last.
 
@@ -454,7 +459,7 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
 
     goal = goal if goal is not None else target
     if (spliced or first_pass is not decimation) and chk.print_ready and goal is not None \
-            and out.n_faces > 1.01 * goal + 2:
+            and _misses(out.n_faces, goal):
         # The repaired patches are undecimated (or the first pass stopped
         # early on purpose); while the target is missed by more than 1 %,
         # decimate this sound mesh further and repair that the same way,
@@ -469,9 +474,9 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
             out, vmap, chk = up.mesh, up.vertex_map, up.check
             level[up.merged] = 0  # decimated after all
             dec_warnings = []  # the first decimation's figures no longer describe the result
-            if out.n_faces <= 1.01 * goal + 2:
+            if not _misses(out.n_faces, goal):
                 break
-        if out.n_faces > 1.01 * goal + 2:
+        if _misses(out.n_faces, goal):
             n_in = mesh.n_faces
             dec_warnings = dec_warnings + [
                 f"decimation reached {1 - out.n_faces / n_in:.1%} reduction (asked {1 - goal / n_in:.1%}): "
