@@ -34,3 +34,53 @@ def test_warm_up_runs_in_the_background_and_never_raises(monkeypatch):
     monkeypatch.setattr(warmup, "_LOADED", set())
     assert warmup.start(deviation=False).result(timeout=60) is None  # logged, not raised
     assert calls and not warmup._LOADED
+
+
+_LOAD_PROBE = """
+import json, sys
+import numba.core.base as base
+refreshes = []
+_orig = base.BaseContext.refresh
+def _counted(self):
+    refreshes.append(1)
+    return _orig(self)
+base.BaseContext.refresh = _counted
+import numpy as np
+from mcube.model import Volume
+from mcube.stages.extract import extract_surface
+from mcube.stages import mc_engine
+from llvmlite.binding import ffi
+a = np.zeros((9, 8, 7), dtype=np.int16)
+a[2:7, 2:6, 2:5] = 1000
+mesh = extract_surface(Volume(a, np.diag([0.5, 0.7, 2.0, 1.0]), kind="intensity"), 300.0, inside="above")
+hits = sum(sum(d.stats.cache_hits.values()) for d in (mc_engine._scan, mc_engine._fill))
+misses = sum(sum(d.stats.cache_misses.values()) for d in (mc_engine._scan, mc_engine._fill))
+numba_events = [a for a, r in getattr(ffi.lib._lock, "_cblist", ()) if a.__module__ == "numba.core.base"]
+print(json.dumps({"refreshes": len(refreshes), "hits": hits, "misses": misses, "faces": int(mesh.n_faces),
+                  "volume": float(abs(np.einsum("ij,ij->i", mesh.vertices[mesh.faces[:, 0]],
+                                                np.cross(mesh.vertices[mesh.faces[:, 1]],
+                                                         mesh.vertices[mesh.faces[:, 2]])).sum() / 6)),
+                  "numba_lock_events": len(numba_events)}))
+"""
+
+
+def test_cached_kernels_load_without_the_registry_refresh():
+    """mcube._numba: a kernel read from numba's cache skips the typing/lowering registry
+    refresh (0.11 s of every command) and gives the same surface as when it was compiled;
+    numba's per-LLVM-call lock events are off."""
+    import json
+    import subprocess
+    import sys
+
+    runs = [json.loads(subprocess.run([sys.executable, "-c", _LOAD_PROBE], capture_output=True, text=True,
+                                      check=True).stdout) for _ in range(2)]
+    loaded = runs[-1]
+    if loaded["misses"]:  # the cache folder is not writable here: nothing was loaded
+        pytest.skip("numba could not cache the kernels in this environment")
+    assert loaded["hits"] >= 2 and loaded["refreshes"] == 0
+    assert loaded["faces"] == runs[0]["faces"] > 0
+    assert loaded["volume"] == runs[0]["volume"]
+    # a 5 x 4 x 3 voxel box of 0.7 mm^3 voxels at iso 300 of 1000: the surface lies 0.7 voxel
+    # beyond the outer voxel centres, corners cut: between the centres' box and (n + 0.4) per axis
+    assert 4 * 3 * 2 * 0.7 < loaded["volume"] < 5.4 * 4.4 * 3.4 * 0.7
+    assert loaded["numba_lock_events"] == 0
