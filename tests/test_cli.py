@@ -182,3 +182,35 @@ def test_extract_of_a_plain_ct_series_imports_neither_pydicom_nor_scipy_linalg(t
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip().splitlines()[-1] == "[]"
+
+
+def test_entry_point_ends_fast_but_like_a_normal_exit(tmp_path):
+    """The console entry point skips only the interpreter's teardown: another
+    thread's work is finished and atexit handlers run before the process
+    ends, the extraction's idle pool does not keep it alive, and the exit
+    code is the command's."""
+    code = (
+        "import atexit, sys, threading, time\n"
+        f"marks = {str(tmp_path / 'marks')!r}\n"
+        "atexit.register(lambda: open(marks + '.atexit', 'w').write('ran'))\n"
+        "def late():\n"
+        "    time.sleep(0.5)\n"
+        "    open(marks + '.thread', 'w').write('done')\n"
+        "threading.Thread(target=late).start()\n"
+        f"sys.argv = ['mcube', '-q', 'extract', {str(SAMPLE / 'ct_phantom.nii.gz')!r}, '--iso', '300',\n"
+        f"            '-o', {str(tmp_path / 'out')!r} + '/']\n"
+        "from mcube.cli import main\n"
+        "main()\n"
+        "print('not reached')\n"
+    )
+    env = dict(os.environ, PYTHONPATH=str(REPO / "src"))
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
+    assert res.returncode == 0, res.stderr
+    assert "not reached" not in res.stdout
+    assert (tmp_path / "marks.atexit").read_text() == "ran"
+    assert (tmp_path / "marks.thread").read_text() == "done"
+    rep = json.loads((tmp_path / "out" / "ct_phantom.json").read_text())
+    assert rep["print_ready"] and rep["max_deviation_mm"] > 0
+    # a failing command keeps its exit code through the same path
+    bad = run("extract", tmp_path / "absent.nii.gz", "--iso", "300", "-o", str(tmp_path) + "/")
+    assert bad.returncode == 3 and bad.stderr.count("\n") == 1

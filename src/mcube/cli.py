@@ -339,26 +339,45 @@ def _on_sigterm(signum, frame):
 def main(argv: list[str] | None = None) -> None:
     """The ``mcube`` console command; exits with a documented code (README "Exit codes").
 
-    Run as the process's entry point (``argv`` not given), it ends with
-    ``os._exit`` once its outputs are closed and its streams flushed: the
-    interpreter's own teardown of numba's and LLVM's compiled modules took
-    0.19 s after every command (measured on ``mcube extract`` of the pancreas
-    CT, 3.5 s in all), and there is nothing left for it to do. Called with an
-    ``argv`` list (tests, other Python code) it raises ``SystemExit`` as usual.
-    It also keeps glibc's allocator to one arena then (:func:`_one_malloc_arena`).
+    Run as the process's entry point (``argv`` not given), it ends without
+    the interpreter's teardown (:func:`_exit_now`). Called with an ``argv``
+    list (tests, other Python code) it raises ``SystemExit`` as usual. It also
+    keeps glibc's allocator to one arena then (:func:`_one_malloc_arena`).
     """
     if argv is None:
         _one_malloc_arena()
     code = _main(sys.argv[1:] if argv is None else argv)
-    if argv is None and _nothing_left_running():
-        for stream in (sys.stdout, sys.stderr):
-            try:
-                stream.flush()
-            except (OSError, ValueError):  # closed or broken pipe: nothing more to say
-                pass
-        logging.shutdown()
-        os._exit(code)
+    if argv is None:
+        _exit_now(code)
     sys.exit(code)
+
+
+def _exit_now(code: int) -> None:
+    """Everything a normal exit does, then ``os._exit``, skipping only the interpreter's teardown.
+
+    That teardown (numba's and LLVM's compiled modules, every module's
+    objects) took 0.12 s after each ``mcube extract`` of the pancreas CT
+    (2.7 s in all), with nothing left for it to do: the other threads are
+    joined first (the extraction's idle pool is stopped), the streams
+    flushed and the ``atexit`` handlers run.
+    """
+    import atexit
+    import threading
+
+    engine = sys.modules.get("mcube.stages.mc_engine")
+    if engine is not None:
+        engine.stop_threads()
+    me = threading.current_thread()
+    for t in threading.enumerate():
+        if t is not me and not t.daemon:
+            t.join()  # (as the interpreter's shutdown would)
+    atexit._run_exitfuncs()  # (logging's shutdown among them)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # closed or broken pipe: nothing more to say
+            pass
+    os._exit(code)
 
 
 def _one_malloc_arena() -> None:
@@ -378,14 +397,6 @@ def _one_malloc_arena() -> None:
         ctypes.CDLL("libc.so.6").mallopt(-8, 1)  # M_ARENA_MAX from malloc.h
     except (OSError, AttributeError):
         pass
-
-
-def _nothing_left_running() -> bool:
-    """No other non-daemon Python thread is alive (its work would be cut short)."""
-    import threading
-
-    me = threading.current_thread()
-    return all(t is me or t.daemon or not t.is_alive() for t in threading.enumerate())
 
 
 def _usage_error() -> type:

@@ -422,6 +422,19 @@ def _in_threads(kernel, chunks, *args, at: int):
         f.result()
 
 
+def stop_threads() -> None:
+    """Stop the extraction's thread pool (its threads idle between calls; the next call starts a new one).
+
+    For a process about to end: the pool's idle threads would otherwise keep
+    it alive until the interpreter's own shutdown.
+    """
+    global _POOL
+    with _POOL_LOCK:
+        pool, _POOL = _POOL, None
+    if pool is not None and pool[0] == os.getpid():
+        pool[1].shutdown(wait=True)
+
+
 def _geometry(a, lo, size, pad):
     """The ``geo`` tuple of the kernels (see ``_at``): window ``lo``/``size`` of
     the view ``a`` (view axes), and one pad layer unless ``pad`` is None."""
