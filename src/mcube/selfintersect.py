@@ -535,20 +535,17 @@ def _shared_table() -> np.ndarray:
     Decoding the equality pattern by table instead of nested branches measured
     3x faster on the adjacent pairs that dominate a closed mesh.
     """
+    # (vectorised: the loop version took 5-10 ms of every check's import)
+    bits = (np.arange(512)[:, None] >> np.arange(9)) & 1  # (mask, 3i+j)
+    grid = bits.reshape(512, 3, 3).astype(bool)
     lut = np.full((512, 5), -1, dtype=np.int64)
-    for mask in range(512):
-        bits = [[(mask >> (3 * i + j)) & 1 for j in range(3)] for i in range(3)]
-        lut[mask, 0] = sum(map(sum, bits))
-        for i in range(3):
-            for j in range(3):
-                if bits[i][j]:
-                    lut[mask, 1], lut[mask, 2] = i, j
-        free_i = [i for i in range(3) if not any(bits[i])]
-        free_j = [j for j in range(3) if not any(bits[i][j] for i in range(3))]
-        if free_i:
-            lut[mask, 3] = free_i[0]
-        if free_j:
-            lut[mask, 4] = free_j[0]
+    lut[:, 0] = bits.sum(axis=1)
+    last = 8 - np.argmax(bits[:, ::-1], axis=1)  # highest set bit = last (i, j) in row-major order
+    some = lut[:, 0] > 0
+    lut[some, 1], lut[some, 2] = last[some] // 3, last[some] % 3
+    free_i, free_j = ~grid.any(axis=2), ~grid.any(axis=1)
+    lut[:, 3] = np.where(free_i.any(axis=1), np.argmax(free_i, axis=1), -1)
+    lut[:, 4] = np.where(free_j.any(axis=1), np.argmax(free_j, axis=1), -1)
     return lut
 
 
