@@ -78,9 +78,13 @@ def test_decimation_damage_is_undone_in_place(sphere, monkeypatch):
         return res
 
     monkeypatch.setattr(dec, "decimate", flaky)
-    g = guard.smooth_and_decimate(sphere, smooth_iterations=0, decimation={"reduction": 0.5})
+    announced = []
+    g = guard.smooth_and_decimate(sphere, smooth_iterations=0, decimation={"reduction": 0.5},
+                                  on_candidate=announced.append)
     assert g.check.print_ready and check_mesh(g.mesh).print_ready and g.rounds >= 1
     assert seen == [None]  # one decimation, repaired by splicing
+    # the repaired mesh was announced before its last check (a caller measures it meanwhile)
+    assert announced and announced[-1] is g.mesh
     # only a patch came back undecimated: the reduction stays within 1 % of the target
     assert g.mesh.n_faces <= 0.5 * sphere.n_faces * 1.01 + 2
     assert g.mesh.vertices[:, 2].min() > -16.0  # nothing left beyond the south pole
@@ -203,8 +207,11 @@ def test_spliced_patches_are_decimated_further(sphere, monkeypatch):
     the sound spliced mesh further (halving at most each time) and repairs that
     against it, until the target is met: print-ready, no reduction warning."""
     calls = _cap_through_once(monkeypatch)
-    g = guard.smooth_and_decimate(sphere, smooth_iterations=0, decimation={"reduction": 0.5})
+    announced = []
+    g = guard.smooth_and_decimate(sphere, smooth_iterations=0, decimation={"reduction": 0.5},
+                                  on_candidate=announced.append)
     assert len(calls) >= 2 and "reduction" not in calls[1] and calls[1]["target_faces"]  # then topped up
+    assert announced == []  # a splice that misses the face goal is never the result: not announced
     assert g.check.print_ready and check_mesh(g.mesh).print_ready
     assert g.mesh.n_faces <= 0.5 * sphere.n_faces * 1.01 + 2
     assert g.mesh.vertices[:, 2].min() > -16.0
@@ -255,3 +262,52 @@ def test_deep_reductions_go_in_steps(sphere, monkeypatch):
     assert guard._face_goal({"reduction": 0.95}, n) == round(0.05 * n)
     assert guard._face_goal({"reduction": 1.5}, n) is None  # left to decimate's validation
     assert guard._face_goal({"reduction": 0.9, "max_error_mm": 0.5}, n) is None
+
+
+def test_deviation_measured_in_the_background_is_the_same(tmp_path, monkeypatch):
+    """The pipeline measures the deviation in a thread, started while the
+    guard checks a repaired mesh and finished while the mesh is written; the
+    report is the one the in-thread measurement gives, bit for bit."""
+    import json
+
+    import nibabel as nib
+
+    import mcube.stages.decimate as dec
+    import mcube.stages.deviation as deviation
+    from mcube.job import run_extract
+    from mcube.options import ExtractOptions
+    from phantoms import centered_affine, sphere_sdf, world_grid
+
+    shape = (40, 40, 40)
+    aff = centered_affine(shape, (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
+    sdf = sphere_sdf(world_grid(shape, aff), (0.0, 0.0, 0.0), 15.0).astype(np.float32)
+    ras = np.diag([-1.0, -1.0, 1.0, 1.0]) @ aff
+    nib.save(nib.Nifti1Image(-sdf, ras), tmp_path / "ball.nii.gz")
+    real = dec.decimate
+
+    def flaky(mesh, frozen=None, **kw):  # one vertex through the far wall: a repair round
+        res = real(mesh, frozen=frozen, **kw)
+        if mesh.n_faces != warmup.tiny_solid().n_faces:
+            v = res.mesh.vertices.copy()
+            v[int(np.argmax(v[:, 2]))] = (0.0, 0.0, -25.0)
+            res.mesh = res.mesh.copy_with(vertices=v)
+        return res
+
+    monkeypatch.setattr(dec, "decimate", flaky)
+    started = []
+    background = deviation.in_background
+    import sys
+
+    monkeypatch.setattr(deviation, "in_background",
+                        lambda *a: started.append(sys._getframe(1).f_code.co_name) or background(*a))
+    opts = ExtractOptions(iso=0.0, kind="intensity", smooth=0)  # (smoothed, the repair patch grows past the goal)
+    threaded = run_extract(tmp_path / "ball.nii.gz", tmp_path / "a.stl", opts)
+    monkeypatch.setattr(deviation, "in_background", lambda *a: None)  # measured in the caller's thread
+    plain = run_extract(tmp_path / "ball.nii.gz", tmp_path / "b.stl", opts)
+    assert started == ["measure_candidate"]  # once, for the repaired mesh the guard announced
+    assert [s["name"] for s in threaded["stages"]] == [s["name"] for s in plain["stages"]]
+    assert threaded["stages"][-1]["name"] == "deviation"
+    on_disk = json.loads((tmp_path / "a.json").read_text())
+    for key in ("max_deviation_mm", "mean_deviation_mm"):
+        assert threaded[key] == plain[key] == on_disk[key] and 0 < threaded[key] < 1.5
+    assert threaded["print_ready"] and threaded["faces"] == plain["faces"]

@@ -130,6 +130,8 @@ def run_extract(input_path: str | Path, output: str | Path | None, opts: Extract
     volume = None
     while pending:
         tgt = pending.pop(0)
+        for r in results:
+            r.settle()  # one measurement in flight at a time
         try:
             results.append(mesh_one(tgt, opts, release=True))
         except EmptyResultError as exc:
@@ -151,6 +153,8 @@ def run_extract(input_path: str | Path, output: str | Path | None, opts: Extract
     planned = [p for p in _planned_files(plan, targets) if not p.exists()]
     try:
         written = _write_meshes(plan, meshes, good, opts)
+        for r in results:
+            r.settle()  # the deviations were measured while the meshes were written
         rep = _report(input_path, header, opts, results, written, load_s, time.perf_counter() - t_start, multi)
         atomic_write_text(plan.report_path, json.dumps(rep, indent=2, default=_json_default) + "\n")
     except BaseException:

@@ -31,6 +31,18 @@ class Result:
     mesh: Mesh
     report: dict
     raw: Mesh | None = None
+    #: completes ``report`` with the deviation still being measured in a thread
+    _pending: object = None
+
+    def settle(self) -> "Result":
+        """Wait for the measurement still running (the deviation) and put it in the report.
+
+        The job writes the mesh files meanwhile; a report is complete only after this.
+        """
+        if self._pending is not None:
+            pending, self._pending = self._pending, None
+            pending()
+        return self
 
 
 @dataclass
@@ -97,6 +109,9 @@ class Processed:
     check: object = None
     #: Future of the reference's :class:`~mcube.stages.deviation.PreparedSurface`
     prepared_reference: object = None
+    #: (mesh, Future of its deviation) started while the guard checked that mesh
+    #: (:func:`mcube.stages.deviation.in_background`); used when it is ``mesh``
+    deviation: tuple | None = None
 
 
 def process_mesh(mesh: Mesh, opts: ExtractOptions, *, label_map: bool = False) -> Processed:
@@ -133,15 +148,32 @@ def process_mesh(mesh: Mesh, opts: ExtractOptions, *, label_map: bool = False) -
 
         prepared = prepare_in_background(reference)
 
+    measuring = None
+
+    def measure_candidate(candidate: Mesh):
+        # The guard's last check of a repaired mesh (0.1 s on 424 k faces) and
+        # the deviation of that mesh (0.4 s) are independent: the measurement
+        # starts now and is kept if the check passes (the usual case).
+        nonlocal measuring
+        from .stages.deviation import in_background
+
+        if measuring is not None:
+            measuring[1].exception()  # a candidate that failed its check: let it finish first
+        fut = in_background(candidate, reference, prepared)
+        measuring = None if fut is None else (candidate, fut)
+
     from .stages.guard import smooth_and_decimate
 
     g = smooth_and_decimate(mesh, smooth_iterations=iterations, pass_band=opts.pass_band, decimation=decimation,
                             while_decimating=prepare_reference if opts.deviation else None,
-                            warm_deviation=opts.deviation)
+                            warm_deviation=opts.deviation, on_candidate=measure_candidate if opts.deviation else None)
     stages += g.stages
     warnings += g.warnings
     g.check.seconds = round(g.check_seconds, 4)
-    return Processed(g.mesh, stages, warnings, reference, g.check, prepared)
+    if measuring is not None and measuring[0] is not g.mesh:
+        measuring[1].exception()
+        measuring = None
+    return Processed(g.mesh, stages, warnings, reference, g.check, prepared, measuring)
 
 
 def mesh_one(target: Target, opts: ExtractOptions, *, release: bool = False) -> Result:
@@ -193,6 +225,8 @@ def mesh_labels(volume: Volume, targets: list[Target], opts: ExtractOptions) -> 
     per_label_s = (time.perf_counter() - t0) / max(len(found), 1)
     results = []
     for lm in found:
+        if results:
+            results[-1].settle()  # one measurement in flight at a time
         tgt = by_label[lm.label]
         stage = {"name": "extract", "seconds": round(per_label_s, 4), "faces": lm.mesh.n_faces,
                  "volume_mm3": _signed_volume(lm.mesh), "mask_sigma_mm": lm.sigma_mm, "mask_level": lm.level}
@@ -239,15 +273,31 @@ def finish_mesh(raw: Mesh, stages: list[dict], opts: ExtractOptions, *, target: 
     rep["self_intersections"] = getattr(chk, "self_intersections", None)
     stages.append({"name": "validate", "seconds": round(time.perf_counter() - t0, 4), "faces": mesh.n_faces,
                    "volume_mm3": rep["volume_mm3"]})
+    pending = labelled = None
     if opts.deviation and reference is not mesh:
-        from .stages.deviation import surface_deviation
+        from .stages.deviation import in_background, surface_deviation
 
-        t0 = time.perf_counter()
-        prepared = done.prepared_reference.result() if done.prepared_reference is not None else None
-        dmax, dmean = surface_deviation(mesh, reference, prepared_b=prepared)
-        rep["max_deviation_mm"], rep["mean_deviation_mm"] = float(dmax), float(dmean)
-        stages.append({"name": "deviation", "seconds": round(time.perf_counter() - t0, 4),
-                       "faces": mesh.n_faces, "volume_mm3": rep["volume_mm3"]})
+        def record(dmax, dmean, seconds):
+            into = labelled if labelled is not None else rep  # (the report entry, once labelled)
+            into["max_deviation_mm"], into["mean_deviation_mm"] = float(dmax), float(dmean)
+            stages.append({"name": "deviation", "seconds": round(seconds, 4),
+                           "faces": mesh.n_faces, "volume_mm3": rep["volume_mm3"]})
+
+        # Measured in a thread while the mesh is written (started earlier
+        # still, while the guard checked this mesh, when it could be).
+        fut = done.deviation[1] if done.deviation is not None else \
+            in_background(mesh, reference, done.prepared_reference)
+        if fut is not None:
+            rep["max_deviation_mm"] = rep["mean_deviation_mm"] = None
+
+            def pending_deviation():
+                record(*fut.result())
+
+            pending = pending_deviation
+        else:
+            t0 = time.perf_counter()
+            prepared = done.prepared_reference.result() if done.prepared_reference is not None else None
+            record(*surface_deviation(mesh, reference, prepared_b=prepared), time.perf_counter() - t0)
     else:
         rep["max_deviation_mm"] = rep["mean_deviation_mm"] = 0.0 if not post else None
     rep["raw_volume_mm3"] = stages[[s["name"] for s in stages].index("extract")]["volume_mm3"]
@@ -257,8 +307,8 @@ def finish_mesh(raw: Mesh, stages: list[dict], opts: ExtractOptions, *, target: 
     rep["stages"] = stages
     rep["warnings"] = warnings
     if shown is not None or target.name is not None:
-        rep = {"label": shown, "name": target.name, **rep}
-    return Result(mesh=mesh, report=rep, raw=raw)
+        rep = labelled = {"label": shown, "name": target.name, **rep}
+    return Result(mesh=mesh, report=rep, raw=raw, _pending=pending)
 
 
 def _volume_stages(vol: Volume, iso, inside, label, opts):

@@ -85,18 +85,25 @@ def _quietly(deviation: bool) -> None:
     _LOADED.update(("mesh", "deviation") if deviation else ("mesh",))
 
 
+def in_thread(fn):
+    """``fn()`` in a one-off thread; returns its Future."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcube-load")
+    fut = pool.submit(fn)
+    pool.shutdown(wait=False)
+    return fut
+
+
 def start(deviation: bool = True):
     """:func:`load_mesh_kernels` in a thread; returns a Future (never raises).
 
     Once they are loaded in this process, the future returned is already done.
     """
-    from concurrent.futures import Future, ThreadPoolExecutor
+    from concurrent.futures import Future
 
     if "mesh" in _LOADED and ("deviation" in _LOADED or not deviation):
         done: Future = Future()
         done.set_result(None)
         return done
-    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcube-warm-up")
-    fut = pool.submit(_quietly, deviation)
-    pool.shutdown(wait=False)
-    return fut
+    return in_thread(lambda: _quietly(deviation))

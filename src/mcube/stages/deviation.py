@@ -171,6 +171,39 @@ def prepare_in_background(mesh: Mesh):
     return fut
 
 
+def in_background(mesh_a: Mesh, mesh_b: Mesh, prepared_b=None):
+    """:func:`surface_deviation` in a thread, for overlapping it with the caller's own kernels.
+
+    Returns a Future of ``(max_mm, mean_mm, seconds)`` (``seconds``: the
+    measurement's own wall time), or None when numba's threading layer is
+    not known to let two threads launch parallel kernels at once (only
+    ``omp`` and ``tbb`` do; ``workqueue`` does not): the caller then measures
+    in its own thread. ``prepared_b``: a :class:`PreparedSurface` of
+    ``mesh_b`` or a Future of one (:func:`prepare_in_background`).
+    """
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+
+    from .._numba import numba
+
+    try:
+        if numba.threading_layer() not in ("omp", "tbb"):
+            return None
+    except ValueError:  # no parallel kernel has run yet: the layer is not chosen
+        return None
+
+    def measure():
+        t0 = time.perf_counter()
+        prepared = prepared_b.result() if hasattr(prepared_b, "result") else prepared_b
+        dmax, dmean = surface_deviation(mesh_a, mesh_b, prepared_b=prepared)
+        return dmax, dmean, time.perf_counter() - t0
+
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcube-deviation")
+    fut = pool.submit(measure)
+    pool.shutdown(wait=False)
+    return fut
+
+
 def deviation_details(mesh_a: Mesh, mesh_b: Mesh, *, samples_per_mm2: float | None = None,
                       max_samples: int = 500_000, prepared_a: PreparedSurface | None = None,
                       prepared_b: PreparedSurface | None = None) -> Deviation:

@@ -314,7 +314,7 @@ def _stage(name: str, seconds: float, mesh: Mesh, **extra) -> dict:
 
 def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: float = 0.1,
                         decimation: dict | None = None, max_rounds: int = MAX_ROUNDS,
-                        while_decimating=None, warm_deviation: bool = False) -> Guarded:
+                        while_decimating=None, warm_deviation: bool = False, on_candidate=None) -> Guarded:
     """Taubin-smooth and decimate ``mesh``, then verify and repair locally.
 
     Parameters
@@ -338,6 +338,11 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
         Also load the deviation's kernels during the decimation (the caller
         measures it next); the check's are always loaded then
         (:mod:`mcube.warmup`).
+    on_candidate : callable, optional
+        Called with a repaired mesh that will be the result unless its
+        (incremental) check finds a problem, right before that check: the
+        caller can start measuring it meanwhile. The result is that very
+        object when the bet holds (``Guarded.mesh is candidate``).
 
     Returns
     -------
@@ -357,6 +362,14 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
     # (at its smoothed position), 2 put back where the input had it.
     level = np.zeros(mesh.n_vertices, dtype=np.int8)
     shells = None
+    loading = None
+    if decimation is not None and smooth_iterations > 0:
+        # The decimation's kernels (0.1 s to load, GIL-bound) load in a thread
+        # while the smoothing kernels run without the GIL; none of them is a
+        # parallel kernel, so any threading layer allows it (mcube.warmup).
+        from .. import warmup
+
+        loading = warmup.in_thread(warmup.load_decimation_kernels)
     if smooth_iterations > 0:
         from .clean import component_volumes
         from .smooth import taubin
@@ -413,6 +426,8 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
         # the decimation's own are in (numba loads one kernel at a time).
         from .. import warmup
 
+        if loading is not None:
+            loading.exception()  # wait (a failed load is retried below, where its error is raised)
         warmup.load_decimation_kernels()
         if while_decimating is not None:
             while_decimating()
@@ -446,6 +461,10 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
         sp = splice(smoothed, out, vmap, region) if vmap is not None else _moved(smoothed, out, region)
         level[sp.split & (level == 0)] = 1
         timer["decimate" if decimation is not None else "smooth"] += time.perf_counter() - t0
+        aim = goal if goal is not None else target
+        if on_candidate is not None and first_pass is decimation and (aim is None or not _misses(sp.mesh.n_faces, aim)):
+            # the result if the check below passes: no top-up follows a repair that meets the goal
+            on_candidate(sp.mesh)
         new_chk = timed("check", check_mesh, sp.mesh, locate=True, changed=sp.changed,
                         known_pairs=_known_pairs(chk, sp.kept_faces), tree_order=_tree_order(chk, sp))
         log.debug("guard round %d: %s around %d vertices -> %d vertices out of the decimation, %d put back -> %s",

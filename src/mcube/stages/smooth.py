@@ -201,7 +201,7 @@ def _sort_small(a, s, e):
         a[j + 1] = x
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _csr_kernel(F, n):
     """Neighbour CSR and boundary flags from the faces (see :func:`neighbour_lists`).
 
@@ -209,7 +209,9 @@ def _csr_kernel(F, n):
     row, the run length of neighbour j is the number of faces using edge i-j
     (the (i, j) entry of :func:`_edge_counts`). Serial on purpose: loading a
     cached ``parallel=True`` kernel costs 0.05-0.1 s per process, more than
-    the ~40 ms this takes on an 848 k-face surface.
+    the ~40 ms this takes on an 848 k-face surface. Both kernels here run
+    without the GIL: the decimation's kernels load in a thread meanwhile
+    (:func:`mcube.stages.guard.smooth_and_decimate`).
     """
     m = F.shape[0]
     start = np.zeros(n + 1, dtype=np.int64)
@@ -275,7 +277,7 @@ def _umbrella_step(src, dst, i, indptr, indices, step):
     dst[i, 2] = src[i, 2] + step * (sz * inv - src[i, 2])
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _taubin_kernel(v, indptr, indices, fixed, lamb, mu, iterations):
     """``iterations`` lambda|mu pairs of ``v += step (mean of neighbours - v)``.
 
