@@ -18,7 +18,7 @@ import phantoms as P
 from mcube.check import check_mesh, topology_counts
 from mcube.model import Mesh, Volume
 from mcube.selfintersect import (TriangleBVH, canonical_vertex_ids, count_self_intersections,
-                                 self_intersections)
+                                 self_intersections, star_vertices)
 from mcube.stages.extract import extract_surface
 from mcube.topology import degenerate_faces, edge_stats, face_components
 
@@ -279,3 +279,66 @@ def test_check_counts_on_a_dent_and_cavities(sphere):
     assert (res.shells, res.cavities, res.inverted_shells) == (3, 1, 0)
     want = 4 / 3 * math.pi * (14.0 ** 3 - 9.0 ** 3 + 4.0 ** 3)
     assert res.volume_mm3 == pytest.approx(want, rel=0.01)
+
+
+# ----------------------------------------------------------------------------
+# Flat fans: pairs sharing one such vertex are not tested
+# ----------------------------------------------------------------------------
+
+
+def _fan(angles, radii=None, heights=None, closed=True):
+    """Vertex 0 at the origin, one ring vertex per angle, faces (0, i, i+1) counter-clockwise seen from +z."""
+    k = len(angles)
+    radii = np.ones(k) if radii is None else np.asarray(radii, float)
+    heights = np.zeros(k) if heights is None else np.asarray(heights, float)
+    ring = np.c_[radii * np.cos(angles), radii * np.sin(angles), heights]
+    v = np.vstack([[0.0, 0.0, 0.0], ring]) + CENTER
+    f = np.array([[0, 1 + i, 1 + (i + 1) % k] for i in range(k if closed else k - 1)])
+    return v, f
+
+
+def test_star_vertices_are_the_flat_closed_fans():
+    six = np.linspace(0, 2 * np.pi, 7)[:-1]
+    v, f = _fan(six, heights=[0.3, -0.2, 0.5, 0.1, -0.4, 0.2])  # a bumpy but flat-projecting fan
+    assert star_vertices(v, f)[0]
+    assert star_vertices(v, f[:, ::-1].copy())[0]  # the same fan wound the other way: flat seen from -z
+    assert not star_vertices(v, f[:-1])[0]  # open: a boundary vertex
+    # Twelve faces winding twice around the vertex, every sector counter-clockwise
+    # and each neighbour once in, once out: a fold no single sector shows.
+    twice = np.deg2rad(np.r_[np.arange(6) * 60.0, np.arange(6) * 60.0 + 30.0])
+    v2, f2 = _fan(twice)
+    assert not star_vertices(v2, f2)[0]
+    # One face flipped over its neighbours (a decimation fold-over): a clockwise sector.
+    v3 = v.copy()
+    v3[3] = CENTER + [0.9 * np.cos(six[0] + 0.2), 0.9 * np.sin(six[0] + 0.2), 0.0]  # ring vertex 3 dragged past 1
+    assert not star_vertices(v3, f)[0]
+    # A sliver sector (sine < 1e-6) is not trusted.
+    thin = np.r_[0.0, 1e-8, np.linspace(2.0, 2 * np.pi, 5)[:-1]]
+    assert not star_vertices(*_fan(thin))[0]
+    # Non-finite coordinates: never.
+    v4 = v.copy()
+    v4[2, 0] = np.nan
+    assert not star_vertices(v4, f)[0]
+
+
+def test_star_shortcut_gives_the_same_pairs(sphere):
+    """With the flat-fan shortcut the pairs are exactly those of the full test:
+    on a sphere with a pushed-through cap, on noisy versions full of folds
+    (thousands of crossings, fans of every kind) and on two overlapping spheres."""
+    rng = np.random.default_rng(7)
+    meshes = [dented_sphere(sphere)[0], two_spheres()[0]]
+    for scale in (0.15, 0.4):
+        meshes.append(Mesh(sphere.vertices + rng.normal(0, scale, sphere.vertices.shape), sphere.faces))
+    for mesh in meshes:
+        star = star_vertices(mesh.vertices, mesh.faces)
+        assert 0.05 < star.mean() < 1.0
+        full = self_intersections(mesh.vertices, mesh.faces)
+        assert np.array_equal(self_intersections(mesh.vertices, mesh.faces, star=star), full)
+        bvh = TriangleBVH(mesh.vertices, mesh.faces)
+        some = rng.choice(mesh.n_faces, 300, replace=False)
+        assert np.array_equal(self_intersections(mesh.vertices, mesh.faces, among=some, bvh=bvh, star=star),
+                              rows_with(full, some))
+        assert count_self_intersections(mesh.vertices, mesh.faces, star=star) == len(full)
+    assert len(self_intersections(meshes[-1].vertices, meshes[-1].faces)) > 1000
+    with pytest.raises(ValueError, match="star"):
+        self_intersections(sphere.vertices, sphere.faces, star=np.ones(3, dtype=bool))

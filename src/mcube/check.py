@@ -131,7 +131,8 @@ def check_mesh(mesh: Mesh | list[Mesh], *, intersections: bool = True, locate: b
 
 def _check(mesh: Mesh, intersections: bool, locate: bool = False, changed=None, known_pairs=None,
            tree_order=None) -> CheckResult:
-    from .selfintersect import TriangleBVH, canonical_vertex_ids, count_self_intersections, self_intersections
+    from .selfintersect import (TriangleBVH, canonical_vertex_ids, count_self_intersections, self_intersections,
+                                star_vertices)
 
     v = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
     f = np.ascontiguousarray(mesh.faces, dtype=np.int64)
@@ -211,12 +212,17 @@ def _check(mesh: Mesh, intersections: bool, locate: bool = False, changed=None, 
 
     if locate:
         res.bad_faces = deg.copy()
+    # Pairs sharing one vertex whose fan lies flat need no test (selfintersect.star_vertices).
+    star = star_vertices(v, f, topo.incidence) if intersections else None
+    topo = None  # (the incidence is 30 MB on 424 k faces)
     if intersections and (locate or changed is not None):
         if changed is None:
-            pairs = np.asarray(self_intersections(v, f, weld=False, bvh=bvh), dtype=np.int64).reshape(-1, 2)
+            pairs = np.asarray(self_intersections(v, f, weld=False, bvh=bvh, star=star),
+                               dtype=np.int64).reshape(-1, 2)
         else:
             # Pairs of two unchanged faces are known; the rest have a changed face.
-            fresh = self_intersections(v, f, weld=False, bvh=bvh, among=changed) if changed.any() else None
+            fresh = self_intersections(v, f, weld=False, bvh=bvh, among=changed, star=star) if changed.any() \
+                else None
             pairs = np.asarray(known_pairs, dtype=np.int64).reshape(-1, 2)
             if fresh is not None and len(fresh):
                 pairs = np.concatenate([pairs, fresh])
@@ -226,7 +232,7 @@ def _check(mesh: Mesh, intersections: bool, locate: bool = False, changed=None, 
             res.bad_faces[pairs.ravel()] = True
             res.intersecting_pairs = pairs
     elif intersections:
-        res.self_intersections = count_self_intersections(v, f, weld=False, bvh=bvh)
+        res.self_intersections = count_self_intersections(v, f, weld=False, bvh=bvh, star=star)
     if intersections:
         if res.self_intersections:
             probs.append(f"{_plural(res.self_intersections, 'self-intersecting face pair')}")
@@ -319,6 +325,8 @@ class TopologyCounts:
     duplicate_faces: int
     #: Faces with a boundary edge (used by no other face).
     open_face: np.ndarray
+    #: ``(start, nxt, prv)`` of the vertex -> corner incidence (:func:`_corner_csr`)
+    incidence: tuple = ()
 
 
 def topology_counts(faces: np.ndarray, n_vertices: int) -> TopologyCounts:
@@ -339,7 +347,7 @@ def topology_counts(faces: np.ndarray, n_vertices: int) -> TopologyCounts:
         return TopologyCounts(0, 0, 0, 0, 0, 0, open_face)
     start, corner, nxt, prv = _corner_csr(f, nv)
     c = _topology_kernel(nv, start, corner, nxt, prv, open_face)
-    return TopologyCounts(*(int(x) for x in c), open_face)
+    return TopologyCounts(*(int(x) for x in c), open_face, (start, nxt, prv))
 
 
 @njit(cache=True)

@@ -13,7 +13,9 @@ What counts as an intersection
   touching, coplanar overlap).
 * Faces sharing one vertex ``v``: any common point other than ``v`` (one
   pierces the other, or coplanar wedges overlap). Reduced exactly to "the edge
-  opposite ``v`` in one face meets the other face".
+  opposite ``v`` in one face meets the other face", and not tested at all
+  when ``v``'s fan provably lies flat (:func:`star_vertices`; the check
+  passes it: 93 % of the vertices of a decimated CT surface).
 * Faces sharing an edge: non-coplanar faces can only meet along that edge, so
   only a coplanar fold-over (both third vertices on the same side) counts.
 * Faces sharing all three vertices are duplicates (``check`` reports them
@@ -553,7 +555,7 @@ _SHARED = _shared_table()
 
 
 @njit(cache=True, inline="always")
-def tri_tri(V, T, CT, NRM, TOL, f, g):
+def tri_tri(V, T, CT, NRM, TOL, STAR, f, g):
     """Intersection test for faces f and g (rows of T; CT holds canonical ids), see module docs."""
     mask = 0
     for i in range(3):
@@ -563,9 +565,12 @@ def tri_tri(V, T, CT, NRM, TOL, f, g):
     tol = max(TOL[f], TOL[g])
     if shared == 1:
         # One vertex v in common: a common point other than v exists iff the edge
-        # opposite v in one face meets the other face.
+        # opposite v in one face meets the other face - impossible when v's
+        # fan projects to a plane without overlap (STAR, see star_vertices).
         sf = _SHARED[mask, 1]
         sg = _SHARED[mask, 2]
+        if STAR[CT[f, sf]]:
+            return False
         a = T[f, (sf + 1) % 3]
         b = T[f, (sf + 2) % 3]
         c = T[g, (sg + 1) % 3]
@@ -605,7 +610,7 @@ def _overlap(A, i, B, j):
 
 
 @njit(cache=True)
-def _traverse(a0, b0, V, F, CF, NRM, TOL, skip, TB, NB, logp, out, n_out):
+def _traverse(a0, b0, V, F, CF, NRM, TOL, STAR, skip, TB, NB, logp, out, n_out):
     """Self-collision of the tree below the node pair (a0, b0); (a, a) means "within a".
 
     Both nodes of a pair always sit at the same depth of the complete tree, so
@@ -659,7 +664,7 @@ def _traverse(a0, b0, V, F, CF, NRM, TOL, skip, TB, NB, logp, out, n_out):
             for j in range(i + 1 if a == b else j0, j1):
                 if skip[j] or not _overlap(TB, i, TB, j):
                     continue
-                if tri_tri(V, F, CF, NRM, TOL, i, j):
+                if tri_tri(V, F, CF, NRM, TOL, STAR, i, j):
                     if n_out + count < out.shape[0]:
                         out[n_out + count, 0] = i
                         out[n_out + count, 1] = j
@@ -703,7 +708,7 @@ _CHUNKS = 64
 
 
 @njit(cache=True, parallel=True)
-def _run(V, F, CF, NRM, TOL, skip, TB, NB, logp, items, offsets, out, slot):
+def _run(V, F, CF, NRM, TOL, STAR, skip, TB, NB, logp, items, offsets, out, slot):
     """Intersecting pairs per work item; with ``out`` sized to the total, item
     ``w`` also writes its pairs at ``out[offsets[w]:]`` (disjoint regions, so
     the second pass runs in parallel too). With ``slot > 0`` item ``w`` writes
@@ -720,15 +725,16 @@ def _run(V, F, CF, NRM, TOL, skip, TB, NB, logp, items, offsets, out, slot):
             if a != b and not _overlap(NB, a, NB, b):
                 continue
             if slot > 0:
-                counts[w] = _traverse(a, b, V, F, CF, NRM, TOL, skip, TB, NB, logp,
+                counts[w] = _traverse(a, b, V, F, CF, NRM, TOL, STAR, skip, TB, NB, logp,
                                       out[w * slot:(w + 1) * slot], 0)
             else:
-                counts[w] = _traverse(a, b, V, F, CF, NRM, TOL, skip, TB, NB, logp, out, offsets[w] if write else 0)
+                counts[w] = _traverse(a, b, V, F, CF, NRM, TOL, STAR, skip, TB, NB, logp, out,
+                                      offsets[w] if write else 0)
     return counts
 
 
 @njit(cache=True)
-def _query(i, V, F, CF, NRM, TOL, skip, TB, NB, logp, in_sub, out, n_out):
+def _query(i, V, F, CF, NRM, TOL, STAR, skip, TB, NB, logp, in_sub, out, n_out):
     """Pairs of face i (tree position) with every face whose box overlaps its
     box; a partner j also in the subset is taken only when j > i, so each
     pair is found once. Returns the number found, writing them from n_out."""
@@ -754,7 +760,7 @@ def _query(i, V, F, CF, NRM, TOL, skip, TB, NB, logp, in_sub, out, n_out):
                 continue
             # Same argument order as the full traversal (lower tree position
             # first): the narrow phase is not bit-for-bit symmetric.
-            hit = tri_tri(V, F, CF, NRM, TOL, i, j) if i < j else tri_tri(V, F, CF, NRM, TOL, j, i)
+            hit = tri_tri(V, F, CF, NRM, TOL, STAR, i, j) if i < j else tri_tri(V, F, CF, NRM, TOL, STAR, j, i)
             if hit:
                 if n_out + count < out.shape[0]:
                     out[n_out + count, 0] = min(i, j)
@@ -764,14 +770,15 @@ def _query(i, V, F, CF, NRM, TOL, skip, TB, NB, logp, in_sub, out, n_out):
 
 
 @njit(cache=True, parallel=True)
-def _run_subset(V, F, CF, NRM, TOL, skip, TB, NB, logp, sub, in_sub, offsets, out):
+def _run_subset(V, F, CF, NRM, TOL, STAR, skip, TB, NB, logp, sub, in_sub, offsets, out):
     """:func:`_query` for each subset face (tree positions); two passes like :func:`_run`."""
     counts = np.zeros(sub.shape[0], dtype=np.int64)
     write = out.shape[0] > 0
     for c in prange(sub.shape[0]):
         i = sub[c]
         if not skip[i]:
-            counts[c] = _query(i, V, F, CF, NRM, TOL, skip, TB, NB, logp, in_sub, out, offsets[c] if write else 0)
+            counts[c] = _query(i, V, F, CF, NRM, TOL, STAR, skip, TB, NB, logp, in_sub, out,
+                               offsets[c] if write else 0)
     return counts
 
 
@@ -806,16 +813,20 @@ _WORK_DEPTH = 7
 
 
 @njit(cache=True, parallel=True)
-def _prepare(V, FS, canon, weld, TB):
+def _prepare(V, FS, canon, weld, TB, star):
     """Locality-ordered vertices, faces and canonical faces in tree order, face
-    geometry and the skip mask (see :class:`_Prepared`)."""
+    geometry, the skip mask and ``star`` in the canonical faces' numbering
+    (see :class:`_Prepared`)."""
     n = V.shape[0]
     m = FS.shape[0]
     new = _renumber(FS, n)
     Vn = np.empty_like(V)
+    STAR = star.copy() if weld else np.empty_like(star)
     for x in prange(n):
         for k in range(3):
             Vn[new[x], k] = V[x, k]
+        if not weld:
+            STAR[new[x]] = star[x]
     Fn = np.empty_like(FS)
     CF = np.empty_like(FS) if weld else Fn
     for t in prange(m):
@@ -849,7 +860,7 @@ def _prepare(V, FS, canon, weld, TB):
             if not np.isfinite(TB[t, k]):
                 bad = True
         skip[t] = bad
-    return Vn, Fn, CF, nrm, tol, skip
+    return Vn, Fn, CF, nrm, tol, skip, STAR
 
 
 #: Pairs each work item can list in the one-pass search (:meth:`_Prepared.all_pairs`).
@@ -866,7 +877,7 @@ class _Prepared:
     non-finite coordinates, or the area criterion of topology.degenerate_faces.
     """
 
-    def __init__(self, vertices, faces, weld=True, bvh=None):
+    def __init__(self, vertices, faces, weld=True, bvh=None, star=None):
         v = np.ascontiguousarray(vertices, dtype=np.float64).reshape(-1, 3)
         f = _checked_faces(faces, v.shape[0])
         if bvh is None:
@@ -874,13 +885,19 @@ class _Prepared:
         elif bvh.faces.shape != f.shape:
             raise ValueError("bvh was built for other faces")
         canon = canonical_vertex_ids(v) if weld else np.zeros(0, dtype=np.int64)
-        self.v, self.f, self.cf, self.nrm, self.tol, self.skip = _prepare(v, bvh.faces, canon, weld, bvh.tri_box)
+        if star is None:
+            star = np.zeros(v.shape[0], dtype=np.bool_)
+        elif star.shape != (v.shape[0],) or star.dtype != np.bool_:
+            raise ValueError(f"star: a bool mask with one entry per vertex ({v.shape[0]})")
+        self.v, self.f, self.cf, self.nrm, self.tol, self.skip, self.star = _prepare(
+            v, bvh.faces, canon, weld, bvh.tri_box, star)
         self.bvh = bvh
         self.items = _work_items(bvh.log2_leaves, _WORK_DEPTH)
 
     def args(self):
         b = self.bvh
-        return (self.v, self.f, self.cf, self.nrm, self.tol, self.skip, b.tri_box, b.node_box, b.log2_leaves)
+        return (self.v, self.f, self.cf, self.nrm, self.tol, self.star, self.skip, b.tri_box, b.node_box,
+                b.log2_leaves)
 
     def counts(self):
         return _run(*self.args(), self.items, np.zeros(self.items.shape[0], dtype=np.int64),
@@ -939,18 +956,18 @@ class _Prepared:
 
 
 def count_self_intersections(vertices: np.ndarray, faces: np.ndarray, *, weld: bool = True,
-                             bvh: TriangleBVH | None = None, among=None) -> int:
+                             bvh: TriangleBVH | None = None, among=None, star=None) -> int:
     """Number of intersecting face pairs (see :func:`self_intersections`), without listing them."""
     if len(faces) < 2:
         return 0
-    prep = _Prepared(vertices, faces, weld, bvh)
+    prep = _Prepared(vertices, faces, weld, bvh, star)
     if among is not None:
         return int(prep.subset_pairs(among, count_only=True)[0].sum())
     return int(prep.counts().sum())
 
 
 def self_intersections(vertices: np.ndarray, faces: np.ndarray, max_pairs: int | None = None, *,
-                       weld: bool = True, bvh: TriangleBVH | None = None, among=None) -> np.ndarray:
+                       weld: bool = True, bvh: TriangleBVH | None = None, among=None, star=None) -> np.ndarray:
     """Pairs of faces that intersect each other.
 
     Parameters
@@ -972,6 +989,11 @@ def self_intersections(vertices: np.ndarray, faces: np.ndarray, max_pairs: int |
         incremental guard re-checking the faces it touched). The tree is
         searched from these faces only, so the search costs in proportion to
         their number; the BVH (pass ``bvh``) and per-face set-up stay O(M).
+    star : ndarray of bool (N,), optional
+        :func:`star_vertices` of these faces (of the welded faces, with
+        ``weld``): pairs sharing only such a vertex are not tested, since they
+        cannot meet (on the CT bone surface three quarters of all narrow-phase
+        tests, 0.19 -> 0.11 s). Same result.
 
     Returns
     -------
@@ -989,7 +1011,7 @@ def self_intersections(vertices: np.ndarray, faces: np.ndarray, max_pairs: int |
     """
     if len(faces) < 2:
         return np.zeros((0, 2), dtype=np.int64)
-    prep = _Prepared(vertices, faces, weld, bvh)
+    prep = _Prepared(vertices, faces, weld, bvh, star)
     if among is not None:
         counts, tree_pairs = prep.subset_pairs(among)
     else:
@@ -1001,10 +1023,112 @@ def self_intersections(vertices: np.ndarray, faces: np.ndarray, max_pairs: int |
     return pairs if max_pairs is None else pairs[: int(max_pairs)]
 
 
+#: A fan sector thinner than this (sine of its projected angle), or a direction
+#: test closer than this to a sector's edge, leaves the fan to the full test.
+_STAR_SIN = 1e-6
+#: Fans of more faces are left to the full test (the closed-fan test is quadratic).
+_STAR_MAX = 64
+
+
+def star_vertices(vertices: np.ndarray, faces: np.ndarray, incidence=None) -> np.ndarray:
+    """Vertices whose fan projects onto a plane without overlap (bool per vertex).
+
+    Such a vertex ``v`` is an interior manifold vertex (each neighbour is once
+    the next and once the previous corner of its faces) whose faces, projected
+    along the normalised sum ``n`` of their normals, are all counter-clockwise
+    (positive area) and wind around ``v`` exactly once. The projected faces
+    then tile the plane around ``v``, each a sector meeting the others only
+    along shared edges, so two faces that share only ``v`` have no other
+    common point (a common point would project to a common point):
+    :func:`self_intersections` need not test those pairs. The winding number
+    is counted with triple products (how many sectors contain the direction
+    of the first neighbour); a fan with a sector thinner than ``_STAR_SIN``
+    or a direction that close to a sector edge is left to the full test, as
+    are non-manifold, open and non-finite fans. Folded fans (a decimation's
+    fold-over) wind twice or have a clockwise face, and fail.
+
+    ``incidence``: ``(start, nxt, prv)`` of :func:`mcube.check._corner_csr` for
+    these faces, when the caller has it.
+    """
+    v = np.ascontiguousarray(vertices, dtype=np.float64).reshape(-1, 3)
+    if incidence is None:
+        from .check import _corner_csr
+
+        start, _, nxt, prv = _corner_csr(_checked_faces(faces, v.shape[0]), v.shape[0])
+    else:
+        start, nxt, prv = incidence
+    return _star_kernel(v, start, nxt, prv)
+
+
+@njit(cache=True, parallel=True)
+def _star_kernel(V, start, nxt, prv):
+    n = start.shape[0] - 1
+    star = np.zeros(n, dtype=np.bool_)
+    for v in prange(n):
+        s = start[v]
+        e = start[v + 1]
+        if e - s < 3 or e - s > _STAR_MAX:
+            continue
+        ok = True
+        for i in range(s, e):  # a closed fan: each neighbour once as next, once as previous corner
+            a = nxt[i]
+            n_next = 0
+            n_prev = 0
+            for j in range(s, e):
+                n_next += nxt[j] == a
+                n_prev += prv[j] == a
+            if n_next != 1 or n_prev != 1 or a == v or prv[i] == v:
+                ok = False
+                break
+        if not ok:
+            continue
+        px, py, pz = V[v, 0], V[v, 1], V[v, 2]
+        nx = ny = nz = 0.0
+        for i in range(s, e):
+            ux, uy, uz = V[nxt[i], 0] - px, V[nxt[i], 1] - py, V[nxt[i], 2] - pz
+            wx, wy, wz = V[prv[i], 0] - px, V[prv[i], 1] - py, V[prv[i], 2] - pz
+            nx += uy * wz - uz * wy
+            ny += uz * wx - ux * wz
+            nz += ux * wy - uy * wx
+        nn = np.sqrt(nx * nx + ny * ny + nz * nz)
+        if not nn > 0.0:  # (zero or NaN)
+            continue
+        nx /= nn
+        ny /= nn
+        nz /= nn
+        r0 = nxt[s]
+        rx, ry, rz = V[r0, 0] - px, V[r0, 1] - py, V[r0, 2] - pz
+        rl = np.sqrt(rx * rx + ry * ry + rz * rz)
+        covering = 0  # sectors that contain the direction r (half-open: a sector's start edge is in it)
+        for i in range(s, e):
+            ux, uy, uz = V[nxt[i], 0] - px, V[nxt[i], 1] - py, V[nxt[i], 2] - pz
+            wx, wy, wz = V[prv[i], 0] - px, V[prv[i], 1] - py, V[prv[i], 2] - pz
+            ul = np.sqrt(ux * ux + uy * uy + uz * uz)
+            wl = np.sqrt(wx * wx + wy * wy + wz * wz)
+            area = nx * (uy * wz - uz * wy) + ny * (uz * wx - ux * wz) + nz * (ux * wy - uy * wx)
+            if not area > _STAR_SIN * ul * wl:
+                ok = False
+                break
+            if nxt[i] == r0:
+                covering += 1
+                continue
+            if prv[i] == r0:
+                continue
+            c1 = nx * (uy * rz - uz * ry) + ny * (uz * rx - ux * rz) + nz * (ux * ry - uy * rx)
+            c2 = nx * (ry * wz - rz * wy) + ny * (rz * wx - rx * wz) + nz * (rx * wy - ry * wx)
+            if abs(c1) <= _STAR_SIN * ul * rl or abs(c2) <= _STAR_SIN * rl * wl:
+                ok = False
+                break
+            if c1 > 0.0 and c2 > 0.0:
+                covering += 1
+        star[v] = ok and covering == 1
+    return star
+
+
 def triangles_intersect(vertices: np.ndarray, face_a, face_b) -> bool:
     """The narrow-phase test for one pair of faces (exposed for tests and debugging)."""
     v = np.ascontiguousarray(vertices, dtype=np.float64)
     t = np.array([face_a, face_b], dtype=np.int64)
     ct = canonical_vertex_ids(v)[t]
     nrm, tol = face_geometry(v, t)
-    return bool(tri_tri(v, t, ct, nrm, tol, 0, 1))
+    return bool(tri_tri(v, t, ct, nrm, tol, np.zeros(v.shape[0], dtype=np.bool_), 0, 1))
