@@ -238,7 +238,8 @@ def section_stages(repeat: int) -> None:
 
 def section_whole(tmp: Path, repeat: int) -> None:
     print("\n## 4. whole command")
-    d2s = shutil.which("dicom2stl")
+    # (the one installed with this interpreter first: a venv's, even when not activated)
+    d2s = shutil.which("dicom2stl", path=str(Path(sys.executable).parent)) or shutil.which("dicom2stl")
     hdr = f"{'input':26s} {'tool':22s} {'wall s':>7s} {'peak MB':>8s} {'faces':>9s}  result"
     print(hdr + "\n" + "-" * len(hdr))
     if PANCREAS.is_dir():

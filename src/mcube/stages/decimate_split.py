@@ -278,15 +278,43 @@ def _workers() -> int:
 
 def _face_slabs(V, F, k):
     """Slab of each face: ``k`` equal-count slabs of face centroids along the longest axis."""
-    span = [float(np.ptp(V[:, a])) if V.shape[0] else 0.0 for a in range(3)]
-    axis = int(np.argmax(span))
-    x = V[:, axis]
-    c = x[F[:, 0]] + x[F[:, 1]] + x[F[:, 2]]
+    c = _centroid_sums(V, F)
     # quantiles of a strided sample: balanced to a fraction of a percent, 20x cheaper than sorting all
     step = max(1, c.shape[0] // 65536)
     sample = np.sort(c[::step])
     cuts = sample[[int(math.floor(i * sample.size / k)) for i in range(1, k)]]
-    return np.searchsorted(cuts, c, side="right").astype(np.int64)
+    return _slab_labels(c, cuts)
+
+
+@njit(cache=True, nogil=True)
+def _centroid_sums(V, F):  # pragma: no cover - compiled
+    """Three times each face's centroid coordinate along the axis of V's longest extent."""
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    for i in range(V.shape[0]):
+        for a in range(3):
+            lo[a] = min(lo[a], V[i, a])
+            hi[a] = max(hi[a], V[i, a])
+    axis = 0
+    for a in (1, 2):
+        if hi[a] - lo[a] > hi[axis] - lo[axis]:
+            axis = a
+    c = np.empty(F.shape[0])
+    for f in range(F.shape[0]):
+        c[f] = V[F[f, 0], axis] + V[F[f, 1], axis] + V[F[f, 2], axis]
+    return c
+
+
+@njit(cache=True, nogil=True)
+def _slab_labels(c, cuts):  # pragma: no cover - compiled
+    """``searchsorted(cuts, c, side="right")`` for a few sorted cuts."""
+    lab = np.empty(c.shape[0], np.int64)
+    for f in range(c.shape[0]):
+        r = 0
+        while r < cuts.shape[0] and c[f] >= cuts[r]:
+            r += 1
+        lab[f] = r
+    return lab
 
 
 def _used(F, n):
