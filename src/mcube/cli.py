@@ -123,7 +123,8 @@ def extract(
     opts = ExtractOptions.merged(*layers)
     from .job import run_extract
 
-    rep = run_extract(input, output, opts, report=report, overwrite=overwrite, fmt="." + fmt.lower().lstrip("."))
+    rep = run_extract(input, output, opts, report=report, overwrite=overwrite, fmt="." + fmt.lower().lstrip("."),
+                      prefetch=_PROCESS_ENTRY)
     if preview is not None:
         from .preview import render_report_meshes
 
@@ -336,6 +337,10 @@ def _on_sigterm(signum, frame):
     raise KeyboardInterrupt
 
 
+#: Set by :func:`main` when it is the process's entry point (the console command).
+_PROCESS_ENTRY = False
+
+
 def main(argv: list[str] | None = None) -> None:
     """The ``mcube`` console command; exits with a documented code (README "Exit codes").
 
@@ -344,8 +349,10 @@ def main(argv: list[str] | None = None) -> None:
     list (tests, other Python code) it raises ``SystemExit`` as usual. It also
     keeps glibc's allocator to one arena then (:func:`_one_malloc_arena`).
     """
+    global _PROCESS_ENTRY
     if argv is None:
         _one_malloc_arena()
+        _PROCESS_ENTRY = True
     code = _main(sys.argv[1:] if argv is None else argv)
     if argv is None:
         _exit_now(code)

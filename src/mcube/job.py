@@ -96,8 +96,14 @@ def _targets(volume: Volume | list[Volume], opts: ExtractOptions) -> tuple[list[
 
 
 def run_extract(input_path: str | Path, output: str | Path | None, opts: ExtractOptions, *,
-                report: str | Path | None = None, overwrite: bool = False, fmt: str = ".stl") -> dict:
-    """Run one extract job and return its report (also written to disk)."""
+                report: str | Path | None = None, overwrite: bool = False, fmt: str = ".stl",
+                prefetch: bool = False) -> dict:
+    """Run one extract job and return its report (also written to disk).
+
+    ``prefetch``: read the input in a forked process while this one loads
+    the compiled kernels (:mod:`mcube.io.prefetch`; for a process with no
+    other thread, i.e. the console command).
+    """
     from .io.load import load_volume
 
     t_start = time.perf_counter()
@@ -108,8 +114,19 @@ def run_extract(input_path: str | Path, output: str | Path | None, opts: Extract
         check_writable(plan.mesh_path, overwrite)
         check_writable(plan.report_path, overwrite)
     t0 = time.perf_counter()
-    volume = load_volume(input_path, frame=opts.frame, spacing=opts.spacing, origin=opts.origin,
-                         series_uid=opts.series, kind=opts.kind, reference=opts.reference)
+    load_args = dict(frame=opts.frame, spacing=opts.spacing, origin=opts.origin, series_uid=opts.series,
+                     kind=opts.kind, reference=opts.reference)
+    volume = None
+    if prefetch:
+        from . import warmup
+        from .io import prefetch as fetch
+
+        pending = fetch.start(input_path, **load_args) if fetch.worth_it(input_path) else None
+        if pending is not None:
+            warmup.load_extraction_kernels()
+            volume = pending.result()
+    if volume is None:
+        volume = load_volume(input_path, **load_args)
     load_s = time.perf_counter() - t0
     targets, multi = _targets(volume, opts)
     plan = plan_outputs(input_path, output, multi, report, fmt)

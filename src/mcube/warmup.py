@@ -46,6 +46,19 @@ def tiny_solid() -> Mesh:
     return Mesh(np.concatenate([v0, v1]), np.concatenate([f0, f1 + len(v0)]))
 
 
+def load_extraction_kernels() -> None:
+    """Import numba and load the extraction's kernels for CT-like int16 data (a tiny block; never raises)."""
+    try:
+        from .model import Volume
+        from .stages.extract import extract_surface
+
+        block = np.zeros((6, 6, 6), dtype=np.int16)
+        block[2:4, 2:4, 2:4] = 1000
+        extract_surface(Volume(block, np.eye(4), kind="intensity"), 300.0, inside="above")
+    except Exception as exc:  # only a missed head start
+        log.debug("extraction warm-up failed: %s", exc)
+
+
 def load_decimation_kernels() -> None:
     """Decimate :func:`tiny_solid` (in the caller's thread): its kernels are then
     loaded before :func:`start` competes for numba's compiler lock."""
