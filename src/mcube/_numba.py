@@ -1,7 +1,7 @@
 """numba, imported the way mcube's kernels need it.
 
-Every compiled kernel imports ``njit``/``prange`` from here. Two start-up
-costs of numba are trimmed, both paid once per process on the critical path
+Every compiled kernel imports ``njit``/``prange`` from here (and numba is
+first imported here: :func:`_import_numba`). Start-up costs of numba are trimmed, both paid once per process on the critical path
 of every ``mcube extract`` (measured on the 2-core reference machine):
 
 * **The registry refresh before a cache load.** ``Cache.load_overload``
@@ -29,10 +29,38 @@ of every ``mcube extract`` (measured on the 2-core reference machine):
 """
 from __future__ import annotations
 
+import os
 import sys
 
-import numba
-from numba import njit, prange, types  # noqa: F401  (re-exported)
+
+def _import_numba() -> None:
+    """``import numba`` without its two optional imports that do nothing here.
+
+    numba imports PyYAML to read a ``.numba_config.yaml`` in the working
+    directory, and SciPy to check that it is not older than 1.0: 15 + 13 ms
+    of every command's start, on its critical path. When there is no such
+    file (and mcube requires SciPy >= 1.11), both are hidden from that one
+    import, which numba handles as "not installed"; both stay importable.
+    """
+    if "numba" in sys.modules:
+        return
+    hidden = [m for m in ("yaml", "scipy") if m not in sys.modules]
+    if os.path.exists(".numba_config.yaml") and "yaml" in hidden:
+        hidden.remove("yaml")  # numba reads it: keep that behaviour
+    for m in hidden:
+        sys.modules[m] = None  # makes "import m" raise ImportError at once
+    try:
+        import numba  # noqa: F401
+    finally:
+        for m in hidden:
+            if sys.modules.get(m, 0) is None:
+                del sys.modules[m]
+
+
+_import_numba()
+
+import numba  # noqa: E402
+from numba import njit, prange, types  # noqa: E402,F401  (re-exported)
 
 _PROBE = "scipy.linalg.cython_blas"
 

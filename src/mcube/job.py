@@ -104,8 +104,6 @@ def run_extract(input_path: str | Path, output: str | Path | None, opts: Extract
     the compiled kernels (:mod:`mcube.io.prefetch`; for a process with no
     other thread, i.e. the console command).
     """
-    from .io.load import load_volume
-
     t_start = time.perf_counter()
     input_path = Path(input_path)
     multi_hint = opts.labels is not None or (opts.frame == "all")
@@ -126,6 +124,8 @@ def run_extract(input_path: str | Path, output: str | Path | None, opts: Extract
             warmup.load_extraction_kernels()
             volume = pending.result()
     if volume is None:
+        from .io.load import load_volume
+
         volume = load_volume(input_path, **load_args)
     load_s = time.perf_counter() - t0
     targets, multi = _targets(volume, opts)

@@ -55,10 +55,10 @@ from functools import lru_cache
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np  # noqa: E402
+
+from .._numba import njit, types  # noqa: E402  (first: it imports numba)
 from llvmlite import ir  # noqa: E402
 from numba.extending import intrinsic  # noqa: E402
-
-from .._numba import njit, types  # noqa: E402
 
 from ..errors import InputFormatError, UsageError  # noqa: E402
 from .mc_tables import CORNER_OFFSETS, EDGE_CORNERS, FACE_CORNERS, resolved_tables  # noqa: E402
