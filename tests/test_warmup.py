@@ -84,3 +84,41 @@ def test_cached_kernels_load_without_the_registry_refresh():
     # beyond the outer voxel centres, corners cut: between the centres' box and (n + 0.4) per axis
     assert 4 * 3 * 2 * 0.7 < loaded["volume"] < 5.4 * 4.4 * 3.4 * 0.7
     assert loaded["numba_lock_events"] == 0
+
+
+def test_early_loads_decimation_first_then_warms_when_the_layer_allows(monkeypatch):
+    """load_early: the decimation's kernels are flagged as soon as they are in; the
+    check's and deviation's follow in the same thread only where two threads may
+    launch parallel kernels at once (omp, tbb), else the guard warms them later."""
+    from mcube._numba import numba
+
+    monkeypatch.setattr(warmup, "_LOADED", set())
+    early = warmup.load_early(deviation=True)
+    assert early.decimation.wait(timeout=600)
+    early.done.result(timeout=600)
+    assert "decimation" in warmup._LOADED
+    assert early.warms == ({"mesh", "deviation"} <= warmup._LOADED)
+    try:
+        layer = numba.threading_layer()
+    except ValueError:
+        layer = None
+    if layer is not None:
+        assert early.warms == (layer in ("omp", "tbb"))
+    # a layer that does not allow it: no warm-up in the early thread
+    monkeypatch.setattr(warmup, "parallel_launches_are_threadsafe", lambda: False)
+    monkeypatch.setattr(warmup, "_LOADED", {"decimation"})
+    late = warmup.load_early(deviation=True)
+    late.done.result(timeout=60)
+    assert not late.warms and warmup._LOADED == {"decimation"}
+
+
+def test_threading_layer_rule(monkeypatch):
+    from mcube._numba import numba
+
+    monkeypatch.setattr(numba, "threading_layer", lambda: (_ for _ in ()).throw(ValueError("not chosen")))
+    monkeypatch.setattr(numba.config, "THREADING_LAYER", "workqueue")
+    assert not warmup.parallel_launches_are_threadsafe()
+    monkeypatch.setattr(numba.config, "THREADING_LAYER", "omp")
+    assert warmup.parallel_launches_are_threadsafe()
+    monkeypatch.setattr(numba, "threading_layer", lambda: "workqueue")
+    assert not warmup.parallel_launches_are_threadsafe()

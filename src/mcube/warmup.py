@@ -98,6 +98,66 @@ def _quietly(deviation: bool) -> None:
     _LOADED.update(("mesh", "deviation") if deviation else ("mesh",))
 
 
+def parallel_launches_are_threadsafe() -> bool:
+    """Whether two threads may launch numba's parallel kernels at once.
+
+    numba's ``omp`` and ``tbb`` threading layers allow it, ``workqueue``
+    does not. Before the first parallel kernel has chosen the layer, the
+    answer is what numba's default choice will be (tbb, then omp, then
+    workqueue: whichever of their modules imports).
+    """
+    import importlib
+
+    from ._numba import numba
+
+    try:
+        return numba.threading_layer() in ("omp", "tbb")
+    except ValueError:  # not chosen yet
+        pass
+    layer = str(numba.config.THREADING_LAYER)
+    if layer in ("omp", "tbb"):
+        return True
+    if layer not in ("default", "threadsafe"):
+        return False
+    for pool in ("tbbpool", "omppool"):
+        try:
+            importlib.import_module("numba.np.ufunc." + pool)
+            return True
+        except ImportError:
+            continue
+    return False
+
+
+class Early:
+    """:func:`load_early` running in a thread: ``decimation`` is set once the
+    decimation's kernels are in, ``done`` is the Future of the whole."""
+
+    def __init__(self, deviation: bool):
+        self.decimation = threading.Event()
+        self.warms = parallel_launches_are_threadsafe()
+        self.done = in_thread(lambda: self._run(deviation))
+
+    def _run(self, deviation: bool) -> None:
+        try:
+            load_decimation_kernels()
+        finally:
+            self.decimation.set()
+        if self.warms:  # (its parallel kernels run next to the smoothing's)
+            _quietly(deviation)
+
+
+def load_early(deviation: bool) -> Early:
+    """Start loading the decimation's kernels, then the check's and deviation's, in a thread.
+
+    For the time the smoothing kernels run without the GIL and leave a core
+    partly idle (half of one for Taubin's passes on two cores): these
+    GIL-bound loads fill it instead of competing with the decimation's two
+    threads later. The warm-up part only when the threading layer lets two
+    threads launch parallel kernels at once (``Early.warms``).
+    """
+    return Early(deviation)
+
+
 def in_thread(fn):
     """``fn()`` in a one-off thread; returns its Future."""
     from concurrent.futures import ThreadPoolExecutor

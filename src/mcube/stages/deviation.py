@@ -163,12 +163,9 @@ def prepare_in_background(mesh: Mesh):
     The kernels it runs release the GIL, so this overlaps with the caller's
     work. ``.result()`` re-raises whatever the preparation raised.
     """
-    from concurrent.futures import ThreadPoolExecutor
+    from ..warmup import in_thread
 
-    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcube-deviation-prepare")
-    fut = pool.submit(PreparedSurface, mesh)
-    pool.shutdown(wait=False)  # the thread ends with this one task
-    return fut
+    return in_thread(lambda: PreparedSurface(mesh))
 
 
 def in_background(mesh_a: Mesh, mesh_b: Mesh, prepared_b=None):
@@ -182,14 +179,10 @@ def in_background(mesh_a: Mesh, mesh_b: Mesh, prepared_b=None):
     ``mesh_b`` or a Future of one (:func:`prepare_in_background`).
     """
     import time
-    from concurrent.futures import ThreadPoolExecutor
 
-    from .._numba import numba
+    from ..warmup import in_thread, parallel_launches_are_threadsafe
 
-    try:
-        if numba.threading_layer() not in ("omp", "tbb"):
-            return None
-    except ValueError:  # no parallel kernel has run yet: the layer is not chosen
+    if not parallel_launches_are_threadsafe():
         return None
 
     def measure():
@@ -198,10 +191,7 @@ def in_background(mesh_a: Mesh, mesh_b: Mesh, prepared_b=None):
         dmax, dmean = surface_deviation(mesh_a, mesh_b, prepared_b=prepared)
         return dmax, dmean, time.perf_counter() - t0
 
-    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcube-deviation")
-    fut = pool.submit(measure)
-    pool.shutdown(wait=False)
-    return fut
+    return in_thread(measure)
 
 
 def deviation_details(mesh_a: Mesh, mesh_b: Mesh, *, samples_per_mm2: float | None = None,

@@ -364,12 +364,12 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
     shells = None
     loading = None
     if decimation is not None and smooth_iterations > 0:
-        # The decimation's kernels (0.1 s to load, GIL-bound) load in a thread
-        # while the smoothing kernels run without the GIL; none of them is a
-        # parallel kernel, so any threading layer allows it (mcube.warmup).
+        # The decimation's kernels (0.1 s to load, GIL-bound), and the check's
+        # and deviation's when the threading layer allows, load in a thread
+        # while the smoothing kernels run without the GIL (mcube.warmup).
         from .. import warmup
 
-        loading = warmup.in_thread(warmup.load_decimation_kernels)
+        loading = warmup.load_early(warm_deviation)
     if smooth_iterations > 0:
         from .clean import component_volumes
         from .smooth import taubin
@@ -427,11 +427,11 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
         from .. import warmup
 
         if loading is not None:
-            loading.exception()  # wait (a failed load is retried below, where its error is raised)
+            loading.decimation.wait()  # (a failed load is retried below, where its error is raised)
         warmup.load_decimation_kernels()
         if while_decimating is not None:
             while_decimating()
-        warm = warmup.start(deviation=warm_deviation)
+        warm = loading.done if loading is not None and loading.warms else warmup.start(deviation=warm_deviation)
     elif while_decimating is not None:
         while_decimating()
     out, vmap, chk = run(level > 0)
