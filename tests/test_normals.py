@@ -34,3 +34,24 @@ def test_gradient_normals_match_sphere_on_oblique_anisotropic_grid():
     assert _angles_deg(gradient_normals(m2, sdf, inside="below"), t2).mean() < 2.0
     # Facet-based normals are outward too, but less accurate than the gradient on a coarse grid.
     assert _angles_deg(mesh_normals(mesh), truth).mean() < 5.0
+
+
+def test_vertex_normals_only_for_formats_that_store_them(tmp_path, monkeypatch):
+    """STL (facet normals from the winding) and 3MF store no vertex normals: none are computed."""
+    from pathlib import Path
+
+    import mcube.stages.normals as normals
+    from mcube.job import run_extract
+    from mcube.options import ExtractOptions
+
+    calls = []
+    real = normals.mesh_normals
+    monkeypatch.setattr(normals, "mesh_normals", lambda m: calls.append(m.n_faces) or real(m))
+    sample = Path(__file__).resolve().parents[1] / "sample_data" / "ct_phantom.nii.gz"
+    for ext, expect in ((".stl", 0), (".3mf", 0), (".ply", 1)):
+        calls.clear()
+        run_extract(sample, tmp_path / f"m{ext}", ExtractOptions(iso=300, smooth=0, decimate=0),
+                    report=tmp_path / f"m{ext}.json")
+        assert len(calls) == expect, ext
+    ply = (tmp_path / "m.ply").read_bytes()
+    assert b"property float nx" in ply

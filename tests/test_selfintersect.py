@@ -342,3 +342,10 @@ def test_star_shortcut_gives_the_same_pairs(sphere):
     assert len(self_intersections(meshes[-1].vertices, meshes[-1].faces)) > 1000
     with pytest.raises(ValueError, match="star"):
         self_intersections(sphere.vertices, sphere.faces, star=np.ones(3, dtype=bool))
+
+
+def test_star_of_some_vertices_only(sphere):
+    star = star_vertices(sphere.vertices, sphere.faces)
+    some = np.array([0, 5, 5, 17, sphere.n_vertices - 1])
+    part = star_vertices(sphere.vertices, sphere.faces, only=some)
+    assert np.array_equal(part[some], star[some]) and part.sum() == star[np.unique(some)].sum()

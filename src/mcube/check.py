@@ -213,7 +213,9 @@ def _check(mesh: Mesh, intersections: bool, locate: bool = False, changed=None, 
     if locate:
         res.bad_faces = deg.copy()
     # Pairs sharing one vertex whose fan lies flat need no test (selfintersect.star_vertices).
-    star = star_vertices(v, f, topo.incidence) if intersections else None
+    star = None
+    if intersections:  # (an incremental search starts from the changed faces: only their vertices matter)
+        star = star_vertices(v, f, topo.incidence, only=None if changed is None else f[changed].ravel())
     topo = None  # (the incidence is 30 MB on 424 k faces)
     if intersections and (locate or changed is not None):
         if changed is None:

@@ -21,7 +21,7 @@ from .errors import EmptyResultError, UsageError, ValidationError
 from .io.atomic import atomic_write_text, check_writable
 from .model import Mesh, Volume
 from .options import ExtractOptions
-from .pipeline import MESH_EXTS, MULTI_BODY_EXTS, Result, Target, input_stem, mesh_labels, mesh_one
+from .pipeline import MESH_EXTS, MULTI_BODY_EXTS, NORMALS_EXTS, Result, Target, input_stem, mesh_labels, mesh_one
 
 log = logging.getLogger("mcube")
 
@@ -135,7 +135,7 @@ def run_extract(input_path: str | Path, output: str | Path | None, opts: Extract
     results: list[Result] = []
     label_targets = [t for t in targets if t.label is not None and t.volume is volume]
     if label_targets and len(label_targets) == len(targets):
-        results = mesh_labels(volume, targets, opts)
+        results = mesh_labels(volume, targets, opts, normals=plan.ext in NORMALS_EXTS)
         targets = []
     label_targets = None
     # From here on the report needs only the header: the voxels can go as soon
@@ -150,7 +150,7 @@ def run_extract(input_path: str | Path, output: str | Path | None, opts: Extract
         for r in results:
             r.settle()  # one measurement in flight at a time
         try:
-            results.append(mesh_one(tgt, opts, release=True))
+            results.append(mesh_one(tgt, opts, release=True, normals=plan.ext in NORMALS_EXTS))
         except EmptyResultError as exc:
             if not multi:
                 raise

@@ -176,12 +176,18 @@ def process_mesh(mesh: Mesh, opts: ExtractOptions, *, label_map: bool = False) -
     return Processed(g.mesh, stages, warnings, reference, g.check, prepared, measuring)
 
 
-def mesh_one(target: Target, opts: ExtractOptions, *, release: bool = False) -> Result:
+#: Output formats that store vertex normals (STL and 3MF carry none, or facet normals from the winding).
+NORMALS_EXTS = (".ply", ".obj", ".glb")
+
+
+def mesh_one(target: Target, opts: ExtractOptions, *, release: bool = False, normals: bool = True) -> Result:
     """Extract, post-process, validate and measure one structure.
 
     ``release=True`` drops ``target.volume`` once the surface is extracted, so
     a caller that holds no other reference frees the voxels before the mesh
     stages run (the job runner does; peak memory is then volume or mesh, not both).
+    ``normals=False``: no vertex normals, whatever ``opts.normals`` asks (the
+    output format stores none).
     """
     from .stages.extract import extract_surface, resolve_iso
 
@@ -199,24 +205,24 @@ def mesh_one(target: Target, opts: ExtractOptions, *, release: bool = False) -> 
     raw = extract_surface(vol, iso, inside=inside, label=label, engine=opts.engine)
     stages.append(stage_record("extract", t0, raw))
     field = None
-    if opts.normals == "gradient":
+    if opts.normals == "gradient" and normals:
         field = vol if label is None else vol.with_data((vol.data == label).view(np.uint8), kind="mask")
     voxel_volume = None if voxels is None else voxels * vol.voxel_volume_mm3
     if release:
         target.volume = vol = None
     res = finish_mesh(raw, stages, opts, target=target, iso=iso, inside=inside,
-                      voxel_volume_mm3=voxel_volume, normals_field=field)
+                      voxel_volume_mm3=voxel_volume, normals_field=field, normals=normals)
     if opts.hollow_mm:
         res.report["material_volume_mm3"] = res.report["volume_mm3"]
     return res
 
 
-def mesh_labels(volume: Volume, targets: list[Target], opts: ExtractOptions) -> list[Result]:
+def mesh_labels(volume: Volume, targets: list[Target], opts: ExtractOptions, *, normals: bool = True) -> list[Result]:
     """All labels of one label map: one locating pass, per-label crops, parallel extraction."""
     from .stages.labels_extract import extract_labels
 
     if opts.fill_holes or opts.hollow_mm:
-        return [mesh_one(t, opts) for t in targets]  # mask-level stages work per label
+        return [mesh_one(t, opts, normals=normals) for t in targets]  # mask-level stages work per label
     by_label = {t.label: t for t in targets}
     t0 = time.perf_counter()
     sigma = 0.0 if opts.raw else opts.mask_smooth_mm
@@ -231,7 +237,7 @@ def mesh_labels(volume: Volume, targets: list[Target], opts: ExtractOptions) -> 
         stage = {"name": "extract", "seconds": round(per_label_s, 4), "faces": lm.mesh.n_faces,
                  "volume_mm3": _signed_volume(lm.mesh), "mask_sigma_mm": lm.sigma_mm, "mask_level": lm.level}
         res = finish_mesh(lm.mesh, [stage], opts, target=tgt, iso=lm.level, inside="above",
-                          voxel_volume_mm3=lm.voxel_volume_mm3, normals_field=None, label_map=True)
+                          voxel_volume_mm3=lm.voxel_volume_mm3, normals_field=None, label_map=True, normals=normals)
         res.report["voxel_count"] = int(lm.voxel_count)
         results.append(res)
     return results
@@ -244,7 +250,8 @@ def _signed_volume(mesh: Mesh) -> float:
 
 
 def finish_mesh(raw: Mesh, stages: list[dict], opts: ExtractOptions, *, target: Target, iso: float, inside: str,
-                voxel_volume_mm3: float | None, normals_field: Volume | None, label_map: bool = False) -> Result:
+                voxel_volume_mm3: float | None, normals_field: Volume | None, label_map: bool = False,
+                normals: bool = True) -> Result:
     """Post-process an extracted surface, then validate, measure and build its report entry."""
     from .check import check_mesh
     from .stages.measure import measure
@@ -258,7 +265,7 @@ def finish_mesh(raw: Mesh, stages: list[dict], opts: ExtractOptions, *, target: 
         from .stages.normals import gradient_normals
 
         mesh.normals = gradient_normals(mesh, normals_field, inside=inside)
-    elif opts.normals != "none":
+    elif opts.normals != "none" and normals:
         from .stages.normals import mesh_normals
 
         mesh.normals = mesh_normals(mesh)

@@ -1030,7 +1030,7 @@ _STAR_SIN = 1e-6
 _STAR_MAX = 64
 
 
-def star_vertices(vertices: np.ndarray, faces: np.ndarray, incidence=None) -> np.ndarray:
+def star_vertices(vertices: np.ndarray, faces: np.ndarray, incidence=None, only=None) -> np.ndarray:
     """Vertices whose fan projects onto a plane without overlap (bool per vertex).
 
     Such a vertex ``v`` is an interior manifold vertex (each neighbour is once
@@ -1048,7 +1048,9 @@ def star_vertices(vertices: np.ndarray, faces: np.ndarray, incidence=None) -> np
     fold-over) wind twice or have a clockwise face, and fail.
 
     ``incidence``: ``(start, nxt, prv)`` of :func:`mcube.check._corner_csr` for
-    these faces, when the caller has it.
+    these faces, when the caller has it. ``only``: the vertices to examine
+    (int array; the rest come out False), e.g. those of the faces an
+    incremental check searches from.
     """
     v = np.ascontiguousarray(vertices, dtype=np.float64).reshape(-1, 3)
     if incidence is None:
@@ -1057,14 +1059,16 @@ def star_vertices(vertices: np.ndarray, faces: np.ndarray, incidence=None) -> np
         start, _, nxt, prv = _corner_csr(_checked_faces(faces, v.shape[0]), v.shape[0])
     else:
         start, nxt, prv = incidence
-    return _star_kernel(v, start, nxt, prv)
+    todo = np.arange(v.shape[0], dtype=np.int64) if only is None else np.unique(np.asarray(only, dtype=np.int64))
+    return _star_kernel(v, start, nxt, prv, todo)
 
 
 @njit(cache=True, parallel=True)
-def _star_kernel(V, start, nxt, prv):
+def _star_kernel(V, start, nxt, prv, todo):
     n = start.shape[0] - 1
     star = np.zeros(n, dtype=np.bool_)
-    for v in prange(n):
+    for q in prange(todo.shape[0]):
+        v = todo[q]
         s = start[v]
         e = start[v + 1]
         if e - s < 3 or e - s > _STAR_MAX:
