@@ -14,6 +14,24 @@ from mcube.io.load import load_volume
 pytestmark = pytest.mark.skipif(not prefetch.supported(), reason="needs fork, memfd_create and send_fds (Linux)")
 
 
+@pytest.fixture(autouse=True)
+def single_threaded():
+    """prefetch forks only a single-threaded process: stop the extraction's idle pool of earlier tests."""
+    import sys
+    import threading
+    import time
+
+    engine = sys.modules.get("mcube.stages.mc_engine")
+    if engine is not None:
+        engine.stop_threads()
+    for _ in range(100):  # one-off threads of earlier tests finishing
+        if threading.active_count() == 1:
+            break
+        time.sleep(0.05)
+    if threading.active_count() > 1:
+        pytest.skip(f"other threads are running: {[t.name for t in threading.enumerate()]}")
+
+
 def _same(a, b):
     assert type(a) is type(b)
     if isinstance(a, list):
@@ -74,9 +92,20 @@ def test_the_mapping_goes_with_the_array(tmp_path):
     assert affine.shape == (4, 4)
 
 
-def test_unsupported_platform_means_no_prefetch(monkeypatch):
+def test_unsupported_platform_or_other_threads_mean_no_prefetch(monkeypatch):
+    import threading
+
     monkeypatch.setattr(prefetch, "supported", lambda: False)
     assert prefetch.start("anything") is None
+    monkeypatch.undo()
+    stop = threading.Event()
+    other = threading.Thread(target=stop.wait)
+    other.start()
+    try:
+        assert prefetch.start("anything") is None
+    finally:
+        stop.set()
+        other.join()
 
 
 def test_memory_mapped_inputs_are_not_worth_it():
@@ -92,3 +121,37 @@ def test_no_child_is_left_behind(tmp_path):
     pending.result()
     with pytest.raises(ChildProcessError):
         os.waitpid(pid, os.WNOHANG)
+
+
+def test_then_runs_in_the_child_and_failures_there_are_nobodys(tmp_path):
+    a = np.zeros((20, 20, 10), dtype=np.int16)
+    a[5:15, 5:15, 3:7] = 800
+    nib.save(nib.Nifti1Image(a, np.eye(4)), tmp_path / "b.nii.gz")
+    pending = prefetch.start(tmp_path / "b.nii.gz", then=lambda v: (os.getpid(), int((v.data > 300).sum())))
+    vol = pending.result()
+    pid, count = pending.extra
+    assert pid != os.getpid() and count == 10 * 10 * 4 and vol.data.shape == a.shape
+    broken = prefetch.start(tmp_path / "b.nii.gz", then=lambda v: 1 / 0)
+    assert broken.result() is not None and broken.extra is None
+
+
+def test_job_with_prefetch_reports_what_the_plain_job_does(tmp_path, monkeypatch):
+    """The whole extract job, its input read and its voxels counted in the child,
+    gives the report of the in-process job (timings aside) on a DICOM series."""
+    from mcube.job import run_extract
+    from mcube.options import ExtractOptions
+
+    z, y, x = np.mgrid[:12, :40, :44]
+    data = np.where((x - 22) ** 2 / 14 ** 2 + (y - 20) ** 2 / 11 ** 2 + (z - 6) ** 2 / 4 ** 2 < 1, 1400, 0)
+    fac.write_series(tmp_path / "ct", np.transpose(data, (2, 1, 0)).astype(np.int16), np.diag([0.7, 0.8, 2.5, 1.0]))
+    forked = []
+    real = prefetch.start
+    monkeypatch.setattr(prefetch, "start", lambda *a, **k: forked.append(real(*a, **k)) or forked[-1])
+    reps = [run_extract(tmp_path / "ct", tmp_path / f"{p}.stl", ExtractOptions(iso=300), prefetch=p)
+            for p in (True, False)]
+    assert len(forked) == 1 and forked[0] is not None and forked[0].extra[2] > 0  # (counted in the child)
+    timing = {"seconds", "load_seconds", "stages", "outputs", "file", "report_path"}
+    for k in set(reps[0]) - timing:
+        assert reps[0][k] == reps[1][k], k
+    assert reps[0]["voxel_volume_mm3"] > 0
+    assert [s["volume_mm3"] for s in reps[0]["stages"]] == [s["volume_mm3"] for s in reps[1]["stages"]]

@@ -21,7 +21,8 @@ from .errors import EmptyResultError, UsageError, ValidationError
 from .io.atomic import atomic_write_text, check_writable
 from .model import Mesh, Volume
 from .options import ExtractOptions
-from .pipeline import MESH_EXTS, MULTI_BODY_EXTS, NORMALS_EXTS, Result, Target, input_stem, mesh_labels, mesh_one
+from .pipeline import (MESH_EXTS, MULTI_BODY_EXTS, NORMALS_EXTS, Result, Target, input_stem, inside_count, mesh_labels,
+                       mesh_one)
 
 log = logging.getLogger("mcube")
 
@@ -114,21 +115,27 @@ def run_extract(input_path: str | Path, output: str | Path | None, opts: Extract
     t0 = time.perf_counter()
     load_args = dict(frame=opts.frame, spacing=opts.spacing, origin=opts.origin, series_uid=opts.series,
                      kind=opts.kind, reference=opts.reference)
-    volume = None
+    volume = counted = None
     if prefetch:
         from . import warmup
         from .io import prefetch as fetch
 
-        pending = fetch.start(input_path, **load_args) if fetch.worth_it(input_path) else None
+        # A plain intensity extraction's inside-voxel count (for the report) is
+        # made in the child too, which is idle while this process loads numba.
+        plain = opts.label is None and opts.labels is None and not (opts.fill_holes or opts.hollow_mm)
+        then = (lambda v: inside_count(v, opts.iso, opts.inside) if isinstance(v, Volume) else None) if plain else None
+        pending = fetch.start(input_path, then, **load_args) if fetch.worth_it(input_path) else None
         if pending is not None:
             warmup.load_extraction_kernels()
-            volume = pending.result()
+            volume, counted = pending.result(), pending.extra
     if volume is None:
         from .io.load import load_volume
 
         volume = load_volume(input_path, **load_args)
     load_s = time.perf_counter() - t0
     targets, multi = _targets(volume, opts)
+    if counted is not None and len(targets) == 1 and targets[0].volume is volume and targets[0].label is None:
+        targets[0].voxels = counted
     plan = plan_outputs(input_path, output, multi, report, fmt)
     for p in _planned_files(plan, targets):
         check_writable(p, overwrite)

@@ -56,6 +56,8 @@ class Target:
     name: str | None = None
     color: tuple | None = None
     report_label: int | None = None  # id shown in the report when not extracting by label
+    #: ``(iso, inside, voxels inside)`` counted ahead (:func:`inside_count`), used when iso and side match
+    voxels: tuple | None = None
 
 
 def input_stem(path: Path) -> str:
@@ -75,6 +77,14 @@ def stage_record(name: str, t0: float, mesh: Mesh) -> dict:
         "faces": mesh.n_faces,
         "volume_mm3": signed_volume(mesh.vertices, mesh.faces),
     }
+
+
+def inside_count(volume: Volume, iso: float | None, inside: str | None) -> tuple:
+    """``(iso, inside, voxels inside)`` of a plain intensity extraction (for :attr:`Target.voxels`)."""
+    from .stages.extract import resolve_iso
+
+    iso, inside = resolve_iso(volume, iso, inside)
+    return iso, inside, inside_voxel_count(volume, iso, inside, None)
 
 
 def inside_voxel_count(volume: Volume, iso: float, inside: str, label: int | None) -> int:
@@ -200,7 +210,12 @@ def mesh_one(target: Target, opts: ExtractOptions, *, release: bool = False, nor
         label = None
     else:
         label = target.label
-    voxels = inside_voxel_count(vol, iso, inside, label) if not opts.hollow_mm else None
+    if opts.hollow_mm:
+        voxels = None
+    elif target.voxels is not None and label is None and not opts.fill_holes and target.voxels[:2] == (iso, inside):
+        voxels = target.voxels[2]
+    else:
+        voxels = inside_voxel_count(vol, iso, inside, label)
     t0 = time.perf_counter()
     raw = extract_surface(vol, iso, inside=inside, label=label, engine=opts.engine)
     stages.append(stage_record("extract", t0, raw))

@@ -45,10 +45,14 @@ def supported() -> bool:
 
 
 class Pending:
-    """A load running in a child process; :meth:`result` is its Volume(s), or None to load here."""
+    """A load running in a child process; :meth:`result` is its Volume(s), or None to load here.
+
+    ``extra``: what ``then(volume)`` returned in the child (None if it raised).
+    """
 
     def __init__(self, pid: int, sock: socket.socket):
         self._pid, self._sock = pid, sock
+        self.extra = None
 
     def result(self):
         try:
@@ -82,7 +86,8 @@ class Pending:
             with os.fdopen(fd, "rb", buffering=0) as fh:
                 buffers.append(memoryview(mmap.mmap(fh.fileno(), size, mmap.MAP_SHARED,
                                                     mmap.PROT_READ | mmap.PROT_WRITE)))
-        return pickle.loads(header, buffers=buffers)
+        volume, self.extra = pickle.loads(header, buffers=buffers)
+        return volume
 
 
 def _recv_exact(sock: socket.socket, n: int) -> bytes:
@@ -95,10 +100,16 @@ def _recv_exact(sock: socket.socket, n: int) -> bytes:
     return out
 
 
-def start(path, **load_kwargs) -> Pending | None:
-    """Fork a child that loads ``path``; None when this platform cannot."""
-    if not supported():
-        return None
+def start(path, then=None, **load_kwargs) -> Pending | None:
+    """Fork a child that loads ``path``; None when this platform cannot.
+
+    ``then(volume)``, run in the child after the load, computes something
+    from the voxels while the parent is busy (its result: ``Pending.extra``).
+    """
+    import threading
+
+    if not supported() or threading.active_count() > 1:
+        return None  # (forking a process with other threads can leave the child on a lock they held)
     try:
         parent, child = socket.socketpair()
     except OSError:
@@ -112,21 +123,27 @@ def start(path, **load_kwargs) -> Pending | None:
     if pid == 0:  # the child: load, send, and leave without running the parent's exit handlers
         parent.close()
         try:
-            _serve(child, path, load_kwargs)
+            _serve(child, path, load_kwargs, then)
         finally:
             os._exit(0)
     child.close()
     return Pending(pid, parent)
 
 
-def _serve(sock: socket.socket, path, load_kwargs) -> None:
+def _serve(sock: socket.socket, path, load_kwargs, then) -> None:
     try:
         from .load import load_volume
 
         volume = load_volume(path, **load_kwargs)
+        extra = None
+        if then is not None:
+            try:
+                extra = then(volume)
+            except Exception:  # the parent computes it itself (and meets the error there)
+                extra = None
         big: list = []
         # arrays of a megabyte and more (the voxels) out of band, the rest (affines...) in the pickle
-        header = pickle.dumps(volume, protocol=5,
+        header = pickle.dumps((volume, extra), protocol=5,
                               buffer_callback=lambda b: b.raw().nbytes < _OUT_OF_BAND or big.append(b))
         if len(big) > _MAX_FDS:
             raise ValueError("too many arrays to pass")
