@@ -178,3 +178,25 @@ def test_real_ct_bone_smoothing():
     m = extract_surface(v, 300)
     s = smooth.taubin(m)
     assert abs(vol(s) / vol(m) - 1) < 0.01
+
+
+def test_compiled_any_corner_and_grow_match_numpy():
+    """topology.any_corner / grow take a compiled pass from 100 k faces: the same answers."""
+    from mcube import topology
+
+    rng = np.random.default_rng(3)
+    n = 60_000
+    f = rng.integers(0, n, size=(150_000, 3))
+    mask = rng.random(n) < 0.01
+    before = mask.copy()
+    ref = mask[f[:, 0]] | mask[f[:, 1]] | mask[f[:, 2]]
+    assert np.array_equal(topology.any_corner(mask, f), ref)
+    assert np.array_equal(topology.any_corner(mask, f[:1000]), ref[:1000])  # (numpy below the threshold)
+    grown = mask.copy()
+    for _ in range(2):
+        touching = grown[f[:, 0]] | grown[f[:, 1]] | grown[f[:, 2]]
+        grown[f[touching].ravel()] = True
+    out = topology.grow(mask, f, 2)
+    assert np.array_equal(out, grown) and not np.array_equal(out, mask)
+    assert np.array_equal(mask, before)  # (the input is not changed in place)
+    assert np.array_equal(topology.grow(mask, f.astype(np.int32), 2), grown)

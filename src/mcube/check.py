@@ -542,6 +542,28 @@ def _topology_kernel(n_vertices, start, corner, nxt, prv, open_face):
     return acc.sum(axis=0)
 
 
+@njit(cache=True, nogil=True)
+def _any_corner_kernel(mask, F):
+    """:func:`mcube.topology.any_corner` in one pass (numpy's three gathers take 4 ms on 850 k faces)."""
+    out = np.empty(F.shape[0], dtype=np.bool_)
+    for t in range(F.shape[0]):
+        out[t] = mask[F[t, 0]] or mask[F[t, 1]] or mask[F[t, 2]]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _grow_kernel(region, F, rings):
+    """``rings`` rings of vertices added to ``region`` through shared faces (in place)."""
+    for _ in range(rings):
+        touching = _any_corner_kernel(region, F)
+        for t in range(F.shape[0]):
+            if touching[t]:
+                region[F[t, 0]] = True
+                region[F[t, 1]] = True
+                region[F[t, 2]] = True
+    return region
+
+
 @njit(cache=True)
 def _face_components_kernel(F, n_vertices):
     """Components of faces sharing a vertex: union-find over vertices (the lower root wins).

@@ -17,14 +17,36 @@ def directed_edges(faces: np.ndarray) -> np.ndarray:
     return np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
 
 
+#: From this many faces, :func:`any_corner` and :func:`grow` use a compiled pass.
+_KERNEL_FROM = 100_000
+
+
 def any_corner(mask: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Per face: is ``mask`` set at any of its three vertices?
 
     ``mask[faces].any(axis=1)`` reduces over a length-3 axis, which NumPy
     does 3-4x slower than three gathers and two ORs (measured 23 vs 6 ms on
-    850 k faces); the guard does this a dozen times per repair round.
+    850 k faces); the guard does this a dozen times per repair round, on the
+    critical path, so big meshes take one compiled pass (1 ms).
     """
+    if len(faces) >= _KERNEL_FROM and mask.dtype == np.bool_:
+        from .check import _any_corner_kernel
+
+        return _any_corner_kernel(np.ascontiguousarray(mask), np.ascontiguousarray(faces, dtype=np.int64))
     return mask[faces[:, 0]] | mask[faces[:, 1]] | mask[faces[:, 2]]
+
+
+def grow(region: np.ndarray, faces: np.ndarray, rings: int) -> np.ndarray:
+    """``region`` (bool per vertex) plus ``rings`` rings of neighbouring vertices (through shared faces)."""
+    region = np.array(region, dtype=bool)
+    if len(faces) >= _KERNEL_FROM:
+        from .check import _grow_kernel
+
+        return _grow_kernel(region, np.ascontiguousarray(faces, dtype=np.int64), int(rings))
+    for _ in range(rings):
+        touching = any_corner(region, faces)
+        region[faces[touching].ravel()] = True
+    return region
 
 
 def finite_rows(vertices: np.ndarray) -> np.ndarray:

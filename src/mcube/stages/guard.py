@@ -56,7 +56,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..model import Mesh
-from ..topology import any_corner
+from ..topology import any_corner, grow
 
 log = logging.getLogger("mcube")
 
@@ -151,7 +151,7 @@ def _smoothing_crossings(smoothed: Mesh, region: np.ndarray) -> np.ndarray:
     """
     from ..selfintersect import self_intersections
 
-    near = _grow(region, smoothed.faces, 1)
+    near = grow(region, smoothed.faces, 1)
     sub = smoothed.faces[any_corner(near, smoothed.faces)]
     found = np.zeros(smoothed.n_vertices, dtype=bool)
     if len(sub) < 2:
@@ -160,15 +160,6 @@ def _smoothing_crossings(smoothed: Mesh, region: np.ndarray) -> np.ndarray:
     pairs = self_intersections(smoothed.vertices[ids], local.reshape(-1, 3))
     found[ids[local.reshape(-1, 3)[pairs.ravel()].ravel()]] = True
     return found
-
-
-def _grow(region: np.ndarray, faces: np.ndarray, rings: int) -> np.ndarray:
-    """Add ``rings`` rings of neighbouring vertices (through shared faces)."""
-    region = region.copy()
-    for _ in range(rings):
-        touching = any_corner(region, faces)
-        region[faces[touching].ravel()] = True
-    return region
 
 
 @dataclass
@@ -300,7 +291,7 @@ def _defect_region(out: Mesh, chk, source: Mesh, vertex_map: np.ndarray | None, 
     hit = np.zeros(out.n_vertices, dtype=bool)
     hit[out.faces[bad].ravel()] = True
     region = hit[vertex_map] & (vertex_map >= 0) if vertex_map is not None else hit
-    return _grow(region, source.faces, rings)
+    return grow(region, source.faces, rings)
 
 
 def _stage(name: str, seconds: float, mesh: Mesh, **extra) -> dict:
@@ -453,7 +444,7 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
         t0 = time.perf_counter()
         escalate = (level >= 1) | (decimation is None)
         if vmap is not None and chk.self_intersections:
-            escalate |= _grow(_smoothing_crossings(smoothed, region), mesh.faces, 1 + (rounds - 1) // 2)
+            escalate |= grow(_smoothing_crossings(smoothed, region), mesh.faces, 1 + (rounds - 1) // 2)
         level[region & escalate] = 2
         smoothed = _put_back(smoothed, mesh, level)
         # Undo the collapses there in place: no second decimation, and the
