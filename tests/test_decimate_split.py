@@ -205,7 +205,9 @@ def test_small_meshes_stay_on_the_serial_kernel(bumpy_torus):
 
 def test_an_empty_slab_falls_back_to_the_serial_kernel(bumpy_torus, slabs):
     m = bumpy_torus
-    slabs.setattr(split, "_face_slabs", lambda V, F, k: np.zeros(F.shape[0], dtype=np.int64))
+    real = split._face_slabs_and_centroids
+    slabs.setattr(split, "_face_slabs_and_centroids",
+                  lambda V, F, k: (np.zeros(F.shape[0], dtype=np.int64), real(V, F, k)[1]))
     assert _digest(dec.decimate(m, reduction=0.5)) == _digest(_serial(m, reduction=0.5))
 
 
@@ -213,3 +215,23 @@ def test_shares_remove_exactly_the_excess():
     assert split._shares([100, 300], 40) == [90, 270]
     stops = split._shares([7, 7, 7], 10)
     assert sum(7 - s for s in stops) == 10 and max(stops) - min(stops) <= 1
+
+
+def test_band_quadrics_come_from_every_face_that_can_touch_the_band(bumpy_torus):
+    """_near_band's face subset holds every face with a corner in the band, in order:
+    the cluster quadrics over it are those over all faces, bit for bit."""
+    V = np.ascontiguousarray(bumpy_torus.vertices - bumpy_torus.vertices.mean(axis=0))
+    F = np.ascontiguousarray(bumpy_torus.faces, dtype=np.int64)
+    lab, centroids = split._face_slabs_and_centroids(V, F, 2)
+    c, axis, span = centroids
+    rng = np.random.default_rng(5)
+    cut = np.median(V[:, axis])
+    near = np.abs(V[:, axis] - cut) < 2.0 * span  # a band-like slab of vertices ...
+    members = np.flatnonzero(near & (rng.random(V.shape[0]) < 0.7))  # ... mapped into a few clusters
+    vmap = np.full(V.shape[0], -1, dtype=np.int64)
+    vmap[members] = rng.integers(0, 50, size=members.size)
+    sub = split._near_band(V, vmap, centroids)
+    touching = np.flatnonzero((vmap[F] >= 0).any(axis=1))
+    assert np.all(np.isin(touching, sub)) and np.all(np.diff(sub) > 0) and sub.size < 0.8 * F.shape[0]
+    kernel = dec._jit(dec._cluster_quadrics_kernel)
+    assert np.array_equal(kernel(V, F[sub], vmap, 50), kernel(V, F, vmap, 50))

@@ -86,7 +86,7 @@ def split_run(V0, F0, locked, target, agg, Q0, run_one, defects):
 
     n0, m = V0.shape[0], F0.shape[0]
     min_n2 = min_face_n2(V0)
-    lab = _face_slabs(V0, F0, REGIONS)
+    lab, centroids = _face_slabs_and_centroids(V0, F0, REGIONS)
     if np.bincount(lab, minlength=REGIONS).min() == 0:  # (centroids all on one side of a cut)
         return run_one(V0, F0, locked, target, agg, Q0, min_n2)
     vmask = _vertex_slabs(F0, lab, n0)
@@ -165,7 +165,7 @@ def split_run(V0, F0, locked, target, agg, Q0, run_one, defects):
         lock_b = rim[ids_b] | frozen_m[ids_b]
         vmap_b = np.where(rep >= 0, loc[np.maximum(rep, 0)], -1)
         if Q0 is None:
-            Qb = _jit(_cluster_quadrics_kernel)(V0, F0, vmap_b, ids_b.size)
+            Qb = _jit(_cluster_quadrics_kernel)(V0, F0[_near_band(V0, vmap_b, centroids)], vmap_b, ids_b.size)
         else:
             Qb = np.zeros((ids_b.size, 10))
             members = np.flatnonzero(vmap_b >= 0)
@@ -278,17 +278,23 @@ def _workers() -> int:
 
 def _face_slabs(V, F, k):
     """Slab of each face: ``k`` equal-count slabs of face centroids along the longest axis."""
-    c = _centroid_sums(V, F)
+    return _face_slabs_and_centroids(V, F, k)[0]
+
+
+def _face_slabs_and_centroids(V, F, k):
+    """:func:`_face_slabs`, and the :func:`_centroid_sums` (with axis and span) it cut by."""
+    c, axis, span = _centroid_sums(V, F)
     # quantiles of a strided sample: balanced to a fraction of a percent, 20x cheaper than sorting all
     step = max(1, c.shape[0] // 65536)
     sample = np.sort(c[::step])
     cuts = sample[[int(math.floor(i * sample.size / k)) for i in range(1, k)]]
-    return _slab_labels(c, cuts)
+    return _slab_labels(c, cuts), (c, axis, span)
 
 
 @njit(cache=True, nogil=True)
 def _centroid_sums(V, F):  # pragma: no cover - compiled
-    """Three times each face's centroid coordinate along the axis of V's longest extent."""
+    """Three times each face's centroid coordinate along the axis of V's longest extent,
+    that axis, and the largest extent of a face along it."""
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
     for i in range(V.shape[0]):
@@ -300,9 +306,12 @@ def _centroid_sums(V, F):  # pragma: no cover - compiled
         if hi[a] - lo[a] > hi[axis] - lo[axis]:
             axis = a
     c = np.empty(F.shape[0])
+    span = 0.0
     for f in range(F.shape[0]):
-        c[f] = V[F[f, 0], axis] + V[F[f, 1], axis] + V[F[f, 2], axis]
-    return c
+        x0, x1, x2 = V[F[f, 0], axis], V[F[f, 1], axis], V[F[f, 2], axis]
+        c[f] = x0 + x1 + x2
+        span = max(span, max(x0, x1, x2) - min(x0, x1, x2))
+    return c, axis, span
 
 
 @njit(cache=True, nogil=True)
@@ -315,6 +324,19 @@ def _slab_labels(c, cuts):  # pragma: no cover - compiled
             r += 1
         lab[f] = r
     return lab
+
+
+def _near_band(V0, vmap_b, centroids):
+    """Input faces that can have a corner in the band (ascending): those whose
+    centroid lies within a face's extent of the band's input vertices along
+    the cut axis. The band's cluster quadrics then sum the same faces in the
+    same order as over all faces (17 -> 3 ms on the pancreas bone)."""
+    c, axis, span = centroids
+    x = V0[vmap_b >= 0, axis]
+    if x.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    slack = 2.0 * span + 1e-9 * (abs(float(x.min())) + abs(float(x.max())) + span)  # (rounding of the sums)
+    return np.flatnonzero((c >= 3.0 * float(x.min()) - slack) & (c <= 3.0 * float(x.max()) + slack))
 
 
 def _used(F, n):
