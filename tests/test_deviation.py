@@ -264,3 +264,32 @@ def test_prepared_reference_gives_the_same_figures():
     assert deviation_details(a, b, max_samples=2000, prepared_a=PreparedSurface(a)) == small
     assert small.covering_radius_mm > plain.covering_radius_mm
     assert plain.max_mm == pytest.approx(0.2, rel=0.15)
+
+
+def test_own_order_is_kept_only_when_coherent():
+    """A coherent order (a few edge lengths per step) is kept; a shuffled mesh is
+    Morton-ordered; the deviation is the same either way."""
+    import mcube.stages.deviation as dev
+
+    def sphere_mesh(radius):
+        shape = (60, 60, 60)
+        aff = P.centered_affine(shape, (0.8, 0.8, 0.8), CENTER)
+        sdf = P.sphere_sdf(P.world_grid(shape, aff), CENTER, radius).astype(np.float32)
+        return extract_surface(Volume(sdf, aff, kind="distance"), 0.0, inside="below")
+
+    b = sphere_mesh(20.3)
+    v, f = dev._spatial_order(np.ascontiguousarray(sphere_mesh(20.0).vertices),
+                              np.ascontiguousarray(sphere_mesh(20.0).faces, dtype=np.int64))
+    a = Mesh(v, f)
+    assert dev._coherent(v, f)
+    kept = dev._spatial_order(v, f)
+    assert kept[0] is v and kept[1] is f
+    rng = np.random.default_rng(4)
+    perm = rng.permutation(len(v))
+    shuffled = Mesh(v[perm], np.argsort(perm)[f][rng.permutation(len(f))])
+    sv, sf = np.ascontiguousarray(shuffled.vertices), np.ascontiguousarray(shuffled.faces, dtype=np.int64)
+    assert not dev._coherent(sv, sf)
+    ov, of = dev._spatial_order(sv, sf)
+    assert dev._coherent(ov, of) and not np.array_equal(ov, sv)
+    d1, d2 = deviation_details(a, b), deviation_details(shuffled, b)
+    assert d1.max_mm == pytest.approx(d2.max_mm, abs=1e-12) and d1.mean_mm == pytest.approx(d2.mean_mm, rel=1e-9)

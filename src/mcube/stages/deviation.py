@@ -303,17 +303,50 @@ def _finite(mesh: Mesh):
 
 
 def _spatial_order(v, f):
-    """The same mesh with vertices and faces renumbered in Morton order.
+    """The same mesh with vertices and faces renumbered in Morton order, unless already coherent.
 
-    Marching-cubes output is not spatially coherent (consecutive vertices of
-    the CT bone surface are a median 9 mm apart), and the searches start
-    from the previous point's answer and read triangles by index: in Morton
-    order both hit the cache (measured 4 -> 0.8 us per query, one thread).
-    Each face keeps its corner order, so windings and lattices are unchanged.
+    The searches start from the previous point's answer and read triangles
+    by index, so an incoherent order misses the cache (a shuffled mesh:
+    4 -> 0.8 us per query in Morton order, one thread). The pancreas CT's
+    bone surface from mcube's marching cubes (and its decimation, which keeps
+    that order) steps a median 2.4 edge lengths from one vertex to the next
+    and 0.5 from face to face: Morton order made its queries only 6 % faster
+    (0.348 -> 0.328 s, 1.4 M queries) for 0.09 s of ordering, so an order
+    within :data:`_COHERENT` edge lengths per step is kept as it is (a small
+    sphere's vertices step 24-77 edges: ordered). Each face keeps its corner
+    order, so windings and lattices are unchanged.
     """
+    if _coherent(v, f):
+        return v, f
     lo, inv = _morton_frame(v)
     perm = _radix_argsort(_morton_keys(v, lo, inv))
     return _renumber(v, f, perm, lo, inv)
+
+
+#: Median step between consecutive vertices (and face centroids), in median
+#: edge lengths, up to which a mesh's own order is kept (:func:`_spatial_order`).
+_COHERENT = 8.0
+
+
+def _coherent(v, f) -> bool:
+    """Whether consecutive vertices and faces are near each other (on a sample of 4 k steps)."""
+    if f.shape[0] < 1000:
+        return False  # (ordering a small mesh costs nothing)
+
+    def centroid(t):
+        return (v[f[t, 0]] + v[f[t, 1]] + v[f[t, 2]]) / 3.0
+
+    fi = np.arange(0, f.shape[0] - 1, max(1, f.shape[0] // 4096))
+    vi = np.arange(0, v.shape[0] - 1, max(1, v.shape[0] // 4096))
+    def median_length(d):
+        x = np.sqrt(np.einsum("ij,ij->i", d, d))
+        x = x[np.isfinite(x)]  # (non-finite vertices)
+        return float(np.median(x)) if x.size else np.inf
+
+    edge = median_length(v[f[fi, 1]] - v[f[fi, 0]])
+    step_f = median_length(centroid(fi + 1) - centroid(fi))
+    step_v = median_length(v[vi + 1] - v[vi])
+    return bool(0 < edge < np.inf and step_v <= _COHERENT * edge and step_f <= _COHERENT * edge)
 
 
 def _median(x: np.ndarray) -> float:
