@@ -15,21 +15,16 @@ pytestmark = pytest.mark.skipif(not prefetch.supported(), reason="needs fork, me
 
 
 @pytest.fixture(autouse=True)
-def single_threaded():
-    """prefetch forks only a single-threaded process: stop the extraction's idle pool of earlier tests."""
+def single_threaded(monkeypatch):
+    """prefetch forks only a single-threaded process. Earlier tests leave idle pools behind
+    (the extraction's, dask's offload thread), which a fork here does not disturb: they are
+    stopped where possible and otherwise overlooked (the refusal itself is tested below)."""
     import sys
-    import threading
-    import time
 
     engine = sys.modules.get("mcube.stages.mc_engine")
     if engine is not None:
         engine.stop_threads()
-    for _ in range(100):  # one-off threads of earlier tests finishing
-        if threading.active_count() == 1:
-            break
-        time.sleep(0.05)
-    if threading.active_count() > 1:
-        pytest.skip(f"other threads are running: {[t.name for t in threading.enumerate()]}")
+    monkeypatch.setattr(prefetch, "_threads_running", lambda: False)
 
 
 def _same(a, b):
@@ -97,7 +92,7 @@ def test_unsupported_platform_or_other_threads_mean_no_prefetch(monkeypatch):
 
     monkeypatch.setattr(prefetch, "supported", lambda: False)
     assert prefetch.start("anything") is None
-    monkeypatch.undo()
+    monkeypatch.undo()  # (the real supported() and _threads_running())
     stop = threading.Event()
     other = threading.Thread(target=stop.wait)
     other.start()

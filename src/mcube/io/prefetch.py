@@ -6,15 +6,18 @@ importing numba with the extraction kernels (0.25 s), one after the other.
 Both hold the GIL, so a thread cannot overlap them (measured: a DICOM read
 next to a busy thread took 8 s instead of 0.07 s). A forked child can: it
 runs :func:`mcube.io.load.load_volume` while the parent loads numba, and
-hands the result back through a socket, the voxels out of band in a memfd
-that the parent maps without a copy.
+hands the result back through a socket: arrays of a megabyte and more (the
+voxels) out of band, each in a memfd of its own that the parent maps
+without a copy (so each is freed with its array, as an allocation would
+be), the rest pickled. Only a single-threaded process forks.
 
 This is an accelerator only. On any failure in the child - the input's
 (a missing file, a corrupt series) or the mechanism's - the parent loads in
 its own process as it would have anyway, so every error message, exit code
 and ``--debug`` traceback is the one the plain load gives. Linux only (fork,
-``memfd_create``, ``send_fds``); used only by the console command, whose
-process has no other thread at that point (:func:`mcube.cli.main`).
+``memfd_create``, ``send_fds``); used by the console command, whose
+process has no other thread at that point (:func:`mcube.cli.main`), and
+not for inputs that load as a memory map (:func:`worth_it`).
 """
 from __future__ import annotations
 
@@ -37,6 +40,12 @@ def worth_it(path) -> bool:
     files, which load as a memory map of the file (nothing read until used)."""
     name = os.fspath(path).lower()
     return not name.endswith((".npy", ".nii"))
+
+
+def _threads_running() -> bool:
+    import threading
+
+    return threading.active_count() > 1
 
 
 def supported() -> bool:
@@ -106,9 +115,7 @@ def start(path, then=None, **load_kwargs) -> Pending | None:
     ``then(volume)``, run in the child after the load, computes something
     from the voxels while the parent is busy (its result: ``Pending.extra``).
     """
-    import threading
-
-    if not supported() or threading.active_count() > 1:
+    if not supported() or _threads_running():
         return None  # (forking a process with other threads can leave the child on a lock they held)
     try:
         parent, child = socket.socketpair()
