@@ -197,6 +197,9 @@ def test_entry_point_ends_fast_but_like_a_normal_exit(tmp_path):
         "    time.sleep(0.5)\n"
         "    open(marks + '.thread', 'w').write('done')\n"
         "threading.Thread(target=late).start()\n"
+        "from concurrent.futures import ThreadPoolExecutor\n"
+        "idle = ThreadPoolExecutor(max_workers=1)\n"  # a library's pool, never shut down: must not hang the exit
+        "idle.submit(lambda: None).result()\n"
         f"sys.argv = ['mcube', '-q', 'extract', {str(SAMPLE / 'ct_phantom.nii.gz')!r}, '--iso', '300',\n"
         f"            '-o', {str(tmp_path / 'out')!r} + '/']\n"
         "from mcube.cli import main\n"

@@ -374,10 +374,17 @@ def _exit_now(code: int) -> None:
     engine = sys.modules.get("mcube.stages.mc_engine")
     if engine is not None:
         engine.stop_threads()
-    me = threading.current_thread()
-    for t in threading.enumerate():
-        if t is not me and not t.daemon:
-            t.join()  # (as the interpreter's shutdown would)
+    shutdown = getattr(threading, "_shutdown", None)
+    if shutdown is not None:
+        # The interpreter's own first step at exit: the thread-exit hooks
+        # (idle concurrent.futures workers of any library are told to leave),
+        # then a join of every other non-daemon thread.
+        shutdown()
+    else:
+        me = threading.current_thread()
+        for t in threading.enumerate():
+            if t is not me and not t.daemon:
+                t.join()
     atexit._run_exitfuncs()  # (logging's shutdown among them)
     for stream in (sys.stdout, sys.stderr):
         try:
