@@ -12,12 +12,39 @@ from mcube.stages.extract import extract_surface
 from phantoms import centered_affine, sphere_sdf, world_grid
 
 
-@pytest.fixture(scope="module")
-def sphere() -> Mesh:
+def _ball() -> tuple[np.ndarray, np.ndarray]:
+    """Signed distance to a 15 mm sphere on a 40^3 1 mm grid, and its affine."""
     shape = (40, 40, 40)
     aff = centered_affine(shape, (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
-    sdf = sphere_sdf(world_grid(shape, aff), (0.0, 0.0, 0.0), 15.0).astype(np.float32)
+    return sphere_sdf(world_grid(shape, aff), (0.0, 0.0, 0.0), 15.0).astype(np.float32), aff
+
+
+@pytest.fixture(scope="module")
+def sphere() -> Mesh:
+    sdf, aff = _ball()
     return extract_surface(Volume(sdf, aff, kind="distance"), 0.0, inside="below")
+
+
+def _push_through_after_decimating(monkeypatch) -> list:
+    """Make every decimation (but the kernel warm-up's) push its top vertex through the
+    far wall; returns the list of the frozen counts each such call was given."""
+    import mcube.stages.decimate as dec
+
+    real = dec.decimate
+    seen = []
+
+    def flaky(mesh, frozen=None, **kw):
+        res = real(mesh, frozen=frozen, **kw)
+        if mesh.n_faces == warmup.tiny_solid().n_faces:
+            return res  # the kernel warm-up's
+        seen.append(None if frozen is None else int(frozen.sum()))
+        v = res.mesh.vertices.copy()
+        v[int(np.argmax(v[:, 2]))] = (0.0, 0.0, -25.0)
+        res.mesh = res.mesh.copy_with(vertices=v)
+        return res
+
+    monkeypatch.setattr(dec, "decimate", flaky)
+    return seen
 
 
 def _pushed_through(mesh: Mesh, scale: float = 1.001):
@@ -62,22 +89,7 @@ def test_undamaged_result_is_checked_once(sphere, monkeypatch):
 def test_decimation_damage_is_undone_in_place(sphere, monkeypatch):
     """A decimator that pushes one output vertex through the far wall: the
     collapses around it are undone without a second decimation."""
-    import mcube.stages.decimate as dec
-
-    real = dec.decimate
-    seen = []
-
-    def flaky(mesh, frozen=None, **kw):
-        res = real(mesh, frozen=frozen, **kw)
-        if mesh.n_faces == warmup.tiny_solid().n_faces:
-            return res  # the kernel warm-up's
-        seen.append(None if frozen is None else int(frozen.sum()))
-        v = res.mesh.vertices.copy()
-        v[int(np.argmax(v[:, 2]))] = (0.0, 0.0, -25.0)
-        res.mesh = res.mesh.copy_with(vertices=v)
-        return res
-
-    monkeypatch.setattr(dec, "decimate", flaky)
+    seen = _push_through_after_decimating(monkeypatch)
     announced = []
     g = guard.smooth_and_decimate(sphere, smooth_iterations=0, decimation={"reduction": 0.5},
                                   on_candidate=announced.append)
@@ -272,28 +284,14 @@ def test_deviation_measured_in_the_background_is_the_same(tmp_path, monkeypatch)
 
     import nibabel as nib
 
-    import mcube.stages.decimate as dec
     import mcube.stages.deviation as deviation
     from mcube.job import run_extract
     from mcube.options import ExtractOptions
-    from phantoms import centered_affine, sphere_sdf, world_grid
 
-    shape = (40, 40, 40)
-    aff = centered_affine(shape, (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
-    sdf = sphere_sdf(world_grid(shape, aff), (0.0, 0.0, 0.0), 15.0).astype(np.float32)
+    sdf, aff = _ball()
     ras = np.diag([-1.0, -1.0, 1.0, 1.0]) @ aff
     nib.save(nib.Nifti1Image(-sdf, ras), tmp_path / "ball.nii.gz")
-    real = dec.decimate
-
-    def flaky(mesh, frozen=None, **kw):  # one vertex through the far wall: a repair round
-        res = real(mesh, frozen=frozen, **kw)
-        if mesh.n_faces != warmup.tiny_solid().n_faces:
-            v = res.mesh.vertices.copy()
-            v[int(np.argmax(v[:, 2]))] = (0.0, 0.0, -25.0)
-            res.mesh = res.mesh.copy_with(vertices=v)
-        return res
-
-    monkeypatch.setattr(dec, "decimate", flaky)
+    _push_through_after_decimating(monkeypatch)  # a repair round in every run
     started = []
     background = deviation.in_background
     import sys

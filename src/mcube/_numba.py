@@ -1,8 +1,10 @@
 """numba, imported the way mcube's kernels need it.
 
-Every compiled kernel imports ``njit``/``prange`` from here (and numba is
-first imported here: :func:`_import_numba`). Start-up costs of numba are trimmed, both paid once per process on the critical path
-of every ``mcube extract`` (measured on the 2-core reference machine):
+Every compiled kernel imports ``njit``/``prange`` from here, and numba is
+first imported here (:func:`_import_numba`: without PyYAML and SciPy). Three
+more start-up costs of numba are trimmed, each paid once per process on the
+critical path of every ``mcube extract`` (measured on the 2-core reference
+machine):
 
 * **The registry refresh before a cache load.** ``Cache.load_overload``
   refreshes the whole typing and lowering registry (imports ``numba.np``,

@@ -992,8 +992,8 @@ def self_intersections(vertices: np.ndarray, faces: np.ndarray, max_pairs: int |
     star : ndarray of bool (N,), optional
         :func:`star_vertices` of these faces (of the welded faces, with
         ``weld``): pairs sharing only such a vertex are not tested, since they
-        cannot meet (on the CT bone surface three quarters of all narrow-phase
-        tests, 0.19 -> 0.11 s). Same result.
+        cannot meet (on the decimated CT bone surface 0.195 -> 0.132 s). Same
+        result.
 
     Returns
     -------

@@ -1,4 +1,4 @@
-"""Load compiled kernels ahead of their first use, while decimation runs.
+"""Load compiled kernels ahead of their first use, beside the smoothing or the decimation.
 
 numba loads a cached kernel on its first call in each process: 4-13 ms per
 kernel, about 0.13 s for the twenty that the print-readiness check and the
@@ -7,7 +7,8 @@ decimation, whose kernels release the GIL and leave CPU to spare (one core
 for a small mesh; a large one is decimated on two threads that wait for
 each other at every sweep). So :func:`start` loads them in a thread while
 decimation runs, by checking and measuring a tiny solid through the same
-code paths (the same argument types, so the same compiled versions).
+code paths (the same argument types, so the same compiled versions);
+:func:`load_early` does it earlier still, beside the smoothing.
 Measured on the pancreas command, with the deviation's reference half
 prepared the same way: 3.20 s, against 3.33 s with both done afterwards.
 

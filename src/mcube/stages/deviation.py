@@ -134,7 +134,7 @@ def surface_deviation(mesh_a: Mesh, mesh_b: Mesh, *, samples_per_mm2: float | No
 
 
 class PreparedSurface:
-    """One side of a measurement made ready: Morton-ordered, per-face figures, nearest-triangle grid.
+    """One side of a measurement made ready: spatially ordered, per-face figures, nearest-triangle grid.
 
     Everything here depends on that mesh alone, so the pipeline prepares the
     reference surface in a thread while decimation runs (:mod:`mcube.warmup`).
@@ -338,6 +338,7 @@ def _coherent(v, f) -> bool:
 
     fi = np.arange(0, f.shape[0] - 1, max(1, f.shape[0] // 4096))
     vi = np.arange(0, v.shape[0] - 1, max(1, v.shape[0] // 4096))
+
     def median_length(d):
         x = np.sqrt(np.einsum("ij,ij->i", d, d))
         x = x[np.isfinite(x)]  # (non-finite vertices)
