@@ -82,7 +82,7 @@ def run_child(cmd: list[str]) -> tuple[float, float, int, str]:
 
 
 def mesh_state(path: Path) -> str:
-    from mcube.check import check_mesh
+    from mcube.mesh.check import check_mesh
     from mcube.io.mesh_read import read_mesh
 
     r = check_mesh(read_mesh(path))
@@ -154,12 +154,12 @@ def stages_worker(repeat: int) -> dict:
     import trimesh
     from trimesh.smoothing import filter_taubin
 
-    from mcube.check import check_mesh
+    from mcube.mesh.check import check_mesh
     from mcube.model import Mesh, Volume
     from mcube.stages.decimate import decimate
     from mcube.stages.extract import extract_surface
     from mcube.stages.smooth import mu_from_pass_band, taubin
-    from mcube.topology import face_components
+    from mcube.mesh.topology import face_components
 
     if PANCREAS.is_dir():
         from mcube.io.load import load_volume

@@ -5,7 +5,7 @@ copying it: the ct-pancreas series is linked file by file into several case
 folders (each one case, bone at iso 300), beside symbolic links to the
 TotalSegmentator CT NIfTIs. Also measures the peak memory of one worker on
 the pancreas CT, the figure that calibrates the memory estimate in
-:mod:`mcube.batch_discover`.
+:mod:`mcube.batch.discover`.
 
 Run: ``PYTHONPATH=src python benchmarks/bench_batch.py [--copies 4] [--workers 1,2]``
 """
@@ -51,7 +51,7 @@ def peak_rss_one_case(outdir: Path, extra: list[str]) -> dict:
         "import resource, sys, json\n"
         "from mcube.options import ExtractOptions\n"
         "from mcube.job import run_extract\n"
-        "from mcube.batch_discover import discover_cases\n"
+        "from mcube.batch.discover import discover_cases\n"
         f"d = discover_cases({str(CT_SERIES.parent)!r}, 'series')\n"
         "c = d.cases[0]\n"
         f"opts = ExtractOptions.merged({{'iso': 300}}, json.loads({json.dumps(json.dumps(_opts(extra)))}))\n"

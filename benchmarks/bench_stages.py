@@ -35,8 +35,8 @@ from mcube.model import Mesh, Volume  # noqa: E402
 from mcube.stages import decimate as dec  # noqa: E402
 from mcube.stages import smooth  # noqa: E402
 from mcube.stages.extract import extract_surface  # noqa: E402
-from mcube.stages.measure import signed_volume, surface_area  # noqa: E402
-from mcube.topology import duplicate_faces, edge_stats, face_components, nonmanifold_vertices  # noqa: E402
+from mcube.mesh.measure import signed_volume, surface_area  # noqa: E402
+from mcube.mesh.topology import duplicate_faces, edge_stats, face_components, nonmanifold_vertices  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "data"
 

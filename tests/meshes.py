@@ -2,7 +2,7 @@
 
 Everything here is independent of the code under test where it measures:
 distances are brute force (Ericson's closest point), topology comes from
-mcube.topology, volumes from the divergence theorem.
+mcube.mesh.topology, volumes from the divergence theorem.
 """
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ from scipy import ndimage
 
 from mcube.model import Mesh, Volume
 from mcube.stages.extract import extract_surface
-from mcube.stages.measure import signed_volume, surface_area
-from mcube.topology import edge_stats, nonmanifold_vertices
+from mcube.mesh.measure import signed_volume, surface_area
+from mcube.mesh.topology import edge_stats, nonmanifold_vertices
 from phantoms import centered_affine, rotation, sphere_sdf, world_grid
 
 

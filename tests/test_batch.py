@@ -24,8 +24,8 @@ import pytest
 
 import dicom_factory as F
 import phantoms as P
-from mcube import batch as B
-from mcube.batch_discover import discover_cases, glob_regex, series_suffix
+from mcube.batch import run as B
+from mcube.batch.discover import discover_cases, glob_regex, series_suffix
 from mcube.options import ExtractOptions
 
 REPO = Path(__file__).resolve().parents[1]

@@ -18,12 +18,12 @@ from scipy.optimize import linprog
 
 import phantoms as P
 from admesh import admesh_report, needs_admesh, opens_as_single_manifold_part, write_stl
-from mcube.check import CheckResult, check_mesh, inconsistent_face_count, nonmanifold_vertex_count
+from mcube.mesh.check import CheckResult, check_mesh, inconsistent_face_count, nonmanifold_vertex_count
 from mcube.model import Mesh, Volume
-from mcube.selfintersect import (canonical_vertex_ids, count_self_intersections, self_intersections,
+from mcube.mesh.selfintersect import (canonical_vertex_ids, count_self_intersections, self_intersections,
                                  triangles_intersect)
 from mcube.stages.extract import extract_surface
-from mcube.topology import nonmanifold_vertices
+from mcube.mesh.topology import nonmanifold_vertices
 
 CENTER = np.array([12.3, -31.7, 104.2])
 OBLIQUE = (P.rotation(20, -35, 50), (0.7, 0.9, 1.3), False)

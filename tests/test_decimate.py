@@ -3,7 +3,7 @@
 Geometry comes from analytic phantoms on anisotropic/oblique grids and a
 CT-like bone with ~1100 noise specks (the case that makes plain quadric
 decimation tear); distances are checked with a brute-force point-to-triangle
-routine written here, topology with mcube.topology.
+routine written here, topology with mcube.mesh.topology.
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from mcube.errors import UsageError
 from mcube.model import Mesh
 from mcube.stages import clean, decimate as dec, smooth
 from mcube.stages.extract import extract_surface
-from mcube.topology import degenerate_faces, duplicate_faces, edge_stats, face_components, nonmanifold_vertices
+from mcube.mesh.topology import degenerate_faces, duplicate_faces, edge_stats, face_components, nonmanifold_vertices
 
 
 # ----------------------------------------------------------------------------
@@ -69,7 +69,7 @@ def test_decimate_90_percent_closed_manifold_and_volume(case):
 def test_decimate_ct_like_bone_never_tears(bone_mesh):
     import fast_simplification
 
-    from mcube.selfintersect import self_intersections
+    from mcube.mesh.selfintersect import self_intersections
 
     m = bone_mesh
     assert closed_manifold(m) and len(self_intersections(m.vertices, m.faces)) == 0
@@ -132,7 +132,7 @@ def test_cluster_quadrics_carry_the_original_surface_into_a_second_pass():
     start of a second pass they keep measuring against the input, so 50 % then
     down to 5 % is as close to the input as one pass to 5 %, where fresh
     quadrics take the first output for the truth and drift."""
-    from mcube.stages.deviation import deviation_details
+    from mcube.mesh.deviation import deviation_details
 
     m = DECIMATION_CASES["torus"]()
     same = dec.decimate(m, reduction=0.5, quadrics=dec.cluster_quadrics(m, np.arange(m.n_vertices), m))
@@ -221,7 +221,7 @@ def test_decimate_open_and_nonmanifold_input_gets_no_worse(slabs, monkeypatch):
 
 
 def test_topology_kernel_counts_match_mcube_topology():
-    """The one-pass kernel behind the input and output checks counts what mcube.topology counts."""
+    """The one-pass kernel behind the input and output checks counts what mcube.mesh.topology counts."""
     m = DECIMATION_CASES["sphere"]()
     V, F = m.vertices, m.faces
     n = len(V)

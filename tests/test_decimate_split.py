@@ -18,7 +18,7 @@ from meshes import closed_manifold, sdf_mesh, vol
 from phantoms import rotation, torus_sdf
 from mcube.stages import decimate as dec
 from mcube.stages import decimate_split as split
-from mcube.stages.deviation import deviation_details
+from mcube.mesh.deviation import deviation_details
 
 
 @pytest.fixture(scope="module")

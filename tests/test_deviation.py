@@ -8,7 +8,7 @@ import pytest
 
 import phantoms as P
 from mcube.model import Mesh, Volume
-from mcube.stages.deviation import deviation_details, point_mesh_distance, surface_deviation
+from mcube.mesh.deviation import deviation_details, point_mesh_distance, surface_deviation
 from mcube.stages.extract import extract_surface
 
 CENTER = np.array([12.3, -31.7, 104.2])
@@ -162,7 +162,7 @@ def test_bad_input():
 
 
 def test_far_points_take_the_bvh_path_exactly():
-    from mcube.stages import deviation as dev
+    from mcube.mesh import deviation as dev
 
     rng = np.random.default_rng(11)
     m = icosphere(3, 10.0)
@@ -214,8 +214,8 @@ def test_grid_equals_bvh_on_real_ct():
     """ct-pancreas bone (848 k faces): the grid search returns the BVH's distances bit for bit."""
     from conftest import shared_path
     from mcube.io.load import load_volume
-    from mcube.selfintersect import LEAF, TriangleBVH
-    from mcube.stages import deviation as dev
+    from mcube.mesh.selfintersect import LEAF, TriangleBVH
+    from mcube.mesh import deviation as dev
 
     m = extract_surface(load_volume(shared_path("ct-pancreas", "series")), 300, inside="above", engine="fast")
     v, f = dev._spatial_order(*dev._finite(m))
@@ -232,7 +232,7 @@ def test_grid_equals_bvh_on_real_ct():
 def test_one_huge_triangle_does_not_blow_up_the_grid():
     # A fine sphere plus one 2 m oblique triangle: binned at the sphere's edge
     # length it would touch ~10^9 cells; the grid coarsens instead.
-    from mcube.stages import deviation as dev
+    from mcube.mesh import deviation as dev
 
     a = icosphere(4, 20.0)
     big = CENTER + np.array([[-1000.0, -1000.0, -1000.0], [1000.0, -900.0, 1000.0], [0.0, 1000.0, 0.0]])
@@ -247,7 +247,7 @@ def test_one_huge_triangle_does_not_blow_up_the_grid():
 
 def test_prepared_reference_gives_the_same_figures():
     """The pipeline prepares the reference in a background thread: same numbers, bit for bit."""
-    from mcube.stages.deviation import PreparedSurface, prepare_in_background
+    from mcube.mesh.deviation import PreparedSurface, prepare_in_background
 
     shape = (30, 30, 30)
     aff = P.centered_affine(shape, (1.0, 0.9, 1.3), (0.0, 0.0, 0.0))
@@ -269,7 +269,7 @@ def test_prepared_reference_gives_the_same_figures():
 def test_own_order_is_kept_only_when_coherent():
     """A coherent order (a few edge lengths per step) is kept; a shuffled mesh is
     Morton-ordered; the deviation is the same either way."""
-    import mcube.stages.deviation as dev
+    import mcube.mesh.deviation as dev
 
     def sphere_mesh(radius):
         shape = (60, 60, 60)

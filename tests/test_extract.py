@@ -10,8 +10,8 @@ import phantoms as P
 from mcube.errors import EmptyResultError, UsageError
 from mcube.model import Volume
 from mcube.stages.extract import extract_surface, tie_free_level
-from mcube.stages.measure import centroid, measure, signed_volume
-from mcube.topology import edge_stats, nonmanifold_vertices
+from mcube.mesh.measure import centroid, measure, signed_volume
+from mcube.mesh.topology import edge_stats, nonmanifold_vertices
 
 # (rotation, spacing, mirror): axis-aligned isotropic, anisotropic oblique, mirrored oblique.
 GRIDS = [
@@ -95,7 +95,7 @@ def test_integer_ties_give_closed_manifold_mesh():
     assert tie_free_level(data, 300, "above") == 299.5
     mesh = extract_surface(vol, 300)
     _closed_manifold(mesh)
-    from mcube.topology import degenerate_faces, duplicate_faces
+    from mcube.mesh.topology import degenerate_faces, duplicate_faces
 
     assert not degenerate_faces(mesh.vertices, mesh.faces).any()
     assert not duplicate_faces(mesh.faces).any()
@@ -109,7 +109,7 @@ def test_float_ties_are_moved_off_the_data():
     assert lvl < 0.5 and np.float32(lvl) == lvl and not np.any(data == np.float32(lvl)) and 0.5 - lvl < 1e-7
     mesh = extract_surface(Volume(data, np.eye(4), kind="probability"))
     _closed_manifold(mesh)
-    from mcube.topology import degenerate_faces
+    from mcube.mesh.topology import degenerate_faces
 
     assert not degenerate_faces(mesh.vertices, mesh.faces).any()
 

@@ -19,7 +19,7 @@ import phantoms as P
 from dicom_factory import write_series
 from mcube.io.load import load_volume
 from mcube.stages.extract import extract_surface
-from mcube.stages.measure import centroid, measure
+from mcube.mesh.measure import centroid, measure
 
 CENTER = np.array([-14.2, 22.9, -61.3])
 LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from mcube import warmup
-from mcube.check import check_mesh
+from mcube.mesh.check import check_mesh
 from mcube.model import Mesh, Volume
 from mcube.stages import guard
 from mcube.stages.extract import extract_surface
@@ -73,7 +73,7 @@ def test_damage_from_smoothing_is_repaired_locally(sphere, monkeypatch):
 
 def test_undamaged_result_is_checked_once(sphere, monkeypatch):
     calls = []
-    import mcube.check as check
+    import mcube.mesh.check as check
 
     real = check.check_mesh
     monkeypatch.setattr(check, "check_mesh", lambda m, **kw: calls.append(m.n_faces) or real(m, **kw))
@@ -284,7 +284,7 @@ def test_deviation_measured_in_the_background_is_the_same(tmp_path, monkeypatch)
 
     import nibabel as nib
 
-    import mcube.stages.deviation as deviation
+    import mcube.mesh.deviation as deviation
     from mcube.job import run_extract
     from mcube.options import ExtractOptions
 

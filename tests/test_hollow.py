@@ -13,13 +13,13 @@ import pytest
 from scipy import ndimage
 
 import phantoms as P
-from mcube.check import check_mesh
+from mcube.mesh.check import check_mesh
 from mcube.errors import EmptyResultError, UsageError
 from mcube.model import Volume
 from mcube.stages.extract import extract_surface
 from mcube.stages.fill import fill_cavities, fill_holes
 from mcube.stages.hollow import bounded_depth, hollow
-from mcube.stages.measure import signed_volume
+from mcube.mesh.measure import signed_volume
 
 CENTER = np.array([12.3, -31.7, 104.2])
 GRIDS = {
@@ -45,7 +45,7 @@ def sphere_volume(grid, radius=20.0, kind="mask", extent=50.0, center=CENTER):
 
 def shells(mesh):
     """Signed volume and mean distance from CENTER of each connected shell."""
-    from mcube.topology import face_components
+    from mcube.mesh.topology import face_components
 
     n, lab = face_components(mesh.faces, mesh.n_vertices)
     out = []

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from mcube.htmlreport import THUMB_WIDTH, write_html_report
+from mcube.render.html import THUMB_WIDTH, write_html_report
 from mcube.io.mesh_write import write_mesh
 from mcube.model import Mesh
 
@@ -171,7 +171,7 @@ def test_batch_html_flag_writes_the_report(tmp_path):
     """`run_batch(..., html=True)`: one page row per manifest row, a thumbnail for each finished case."""
     import nibabel as nib
 
-    from mcube.batch import run_batch
+    from mcube.batch.run import run_batch
     from mcube.options import ExtractOptions
 
     root = tmp_path / "in"

@@ -21,7 +21,7 @@ from mcube.stages.labels_extract import (
     touching_pairs,
     voxel_size_mm3,
 )
-from mcube.stages.measure import centroid, measure, surface_area
+from mcube.mesh.measure import centroid, measure, surface_area
 
 from phantoms import centered_affine, rotation, sphere_sdf, world_grid
 

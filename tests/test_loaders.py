@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from mcube.errors import InputFormatError, InputNotFoundError, UsageError
-from mcube.io.load import infer_kind, load_volume
+from mcube.io.common import infer_kind
+from mcube.io.load import load_volume
 from mcube.model import Volume
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"

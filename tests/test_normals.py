@@ -6,7 +6,7 @@ import numpy as np
 import phantoms as P
 from mcube.model import Volume
 from mcube.stages.extract import extract_surface
-from mcube.stages.normals import gradient_normals, mesh_normals
+from mcube.mesh.normals import gradient_normals, mesh_normals
 
 
 def _angles_deg(a, b):
@@ -40,7 +40,7 @@ def test_vertex_normals_only_for_formats_that_store_them(tmp_path, monkeypatch):
     """STL (facet normals from the winding) and 3MF store no vertex normals: none are computed."""
     from pathlib import Path
 
-    import mcube.stages.normals as normals
+    import mcube.mesh.normals as normals
     from mcube.job import run_extract
     from mcube.options import ExtractOptions
 

@@ -1,7 +1,7 @@
 """Offscreen previews (issue 8): silhouettes, orientation, scale, files and the CLI.
 
 Silhouettes are checked against an independent orthographic projection: the
-test defines each view's screen axes from anatomy (not from mcube.preview),
+test defines each view's screen axes from anatomy (not from mcube.render.preview),
 projects the vertices with the layout's scale and centre, and fills every
 projected triangle with skimage.draw.polygon.
 """
@@ -18,7 +18,7 @@ from PIL import Image
 import phantoms as P
 from mcube.errors import EmptyResultError, OutputError, UsageError
 from mcube.model import Mesh, Volume
-from mcube.preview import BACKGROUND, render_image, render_preview, render_report_meshes
+from mcube.render.preview import BACKGROUND, render_image, render_preview, render_report_meshes
 from mcube.stages.extract import extract_surface
 
 # (image-right, image-up) in LPS, from the definitions: anterior = seen from the
@@ -232,7 +232,7 @@ def _report_folder(tmp_path):
 
 
 def test_report_preview_and_overwrite(tmp_path):
-    from mcube.preview import report_meshes
+    from mcube.render.preview import report_meshes
 
     rep, right, left = _report_folder(tmp_path)
     meshes = report_meshes(rep)
@@ -283,7 +283,7 @@ def test_cli_preview(tmp_path, phantom_meshes, capsys):
 
 
 def test_huge_meshes_are_decimated_for_the_preview_only(monkeypatch, phantom_meshes):
-    import mcube.preview as pv
+    import mcube.render.preview as pv
 
     ell = phantom_meshes[0]
     full, lay = render_image([ell], supersample=1)

@@ -5,7 +5,7 @@ import pytest
 
 from admesh import admesh_report, opens_as_single_manifold_part
 from conftest import shared_path
-from mcube.check import check_mesh
+from mcube.mesh.check import check_mesh
 from mcube.io.mesh_read import read_mesh
 from mcube.job import run_extract
 from mcube.options import ExtractOptions

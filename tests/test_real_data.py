@@ -13,8 +13,8 @@ from mcube.io.mesh_read import read_mesh
 from mcube.job import run_extract
 from mcube.options import ExtractOptions
 from mcube.stages.extract import extract_surface
-from mcube.stages.measure import measure, signed_volume, surface_area
-from mcube.topology import edge_stats, nonmanifold_vertices
+from mcube.mesh.measure import measure, signed_volume, surface_area
+from mcube.mesh.topology import edge_stats, nonmanifold_vertices
 
 
 def _manifold(mesh):

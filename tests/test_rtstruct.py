@@ -12,6 +12,7 @@ from pydicom.sequence import Sequence as DicomSequence
 from pydicom.uid import ExplicitVRLittleEndian, generate_uid
 
 from mcube.errors import EmptyResultError, GeometryError, InputFormatError, UsageError
+from mcube.io.load import load_reference  # noqa: E402
 from mcube.io.rtstruct import (
     _fill_even_odd,
     load_rtstruct,
@@ -184,7 +185,7 @@ def organ_rois(ct):
 def test_oblique_rasterisation_is_exact_and_in_world_space(tmp_path, ct):
     rois, (outer, inner, sq1) = organ_rois(ct)
     rt = write_rtstruct(tmp_path / "rs.dcm", rois, frame_of_reference_uid=ct["for"], series_uid=ct["series"])
-    parts = load_rtstruct_rois(rt, ct["folder"])
+    parts = load_rtstruct_rois(rt, load_reference(rt, ct["folder"]))
     assert [p.meta["label"] for p in parts] == [3, 8]
     ring, islands = parts
     assert ring.kind == "mask" and ring.data.dtype == np.uint8
@@ -215,7 +216,7 @@ def test_oblique_rasterisation_is_exact_and_in_world_space(tmp_path, ct):
 def test_disjoint_rois_give_label_map_keyed_by_roi_number(tmp_path, ct):
     rois, _ = organ_rois(ct)
     rt = write_rtstruct(tmp_path / "rs.dcm", rois, frame_of_reference_uid=ct["for"])
-    vol = load_rtstruct(rt, ct["folder"])
+    vol = load_rtstruct(rt, load_reference(rt, ct["folder"]))
     assert vol.kind == "labels" and vol.shape == ct["shape"]
     assert np.allclose(vol.affine, ct["affine"], atol=1e-6)
     assert vol.label_names == {3: "ring", 8: "islands"}
@@ -235,19 +236,19 @@ def test_overlapping_rois_and_selection(tmp_path, ct):
     rois = [{"number": 1, "name": "BODY", "color": (0, 255, 0), "contours": body},
             {"number": 2, "name": "Heart", "color": (255, 0, 0), "contours": organ}]
     rt = write_rtstruct(tmp_path / "ov.dcm", rois, frame_of_reference_uid=ct["for"])
-    parts = load_rtstruct(rt, ct["folder"])
+    parts = load_rtstruct(rt, load_reference(rt, ct["folder"]))
     assert isinstance(parts, list) and "ROIs overlap ('BODY'&'Heart')" in parts[0].meta["warnings"][0]
     heart_area = expected_fill([polygon((20, 18), 4.2)], ct["shape"][:2]).sum()
     assert int(parts[1].data.sum()) == 2 * heart_area
-    only = load_rtstruct(rt, ct["folder"], rois=["heart"])
+    only = load_rtstruct(rt, load_reference(rt, ct["folder"]), rois=["heart"])
     assert only.kind == "labels" and only.label_names == {2: "Heart"}
     assert int((only.data == 2).sum()) == 2 * heart_area
     with pytest.raises(UsageError, match=r"ROI\(s\) Lung not in the RTSTRUCT; it has 1 \(BODY\), 2 \(Heart\)"):
-        load_rtstruct(rt, ct["folder"], rois=["Lung"])
+        load_rtstruct(rt, load_reference(rt, ct["folder"]), rois=["Lung"])
     # A Volume reference (already loaded CT) gives the same result.
     from mcube.io.dicom import load_dicom
 
-    again = load_rtstruct_rois(rt, load_dicom(ct["folder"]), rois=[2])
+    again = load_rtstruct_rois(rt, load_reference(rt, load_dicom(ct["folder"])), rois=[2])
     assert np.array_equal(again[0].data, parts[1].data)
 
 
@@ -258,26 +259,26 @@ def test_reference_mismatches_are_clean_errors(tmp_path, ct):
                                                       "contours": [(ok[0][0], "CLOSED_PLANAR", None)]}],
                                frame_of_reference_uid=generate_uid())
     with pytest.raises(GeometryError, match="another Frame of Reference"):
-        load_rtstruct(other_for, ct["folder"])
+        load_rtstruct(other_for, load_reference(other_for, ct["folder"]))
     missing = write_rtstruct(tmp_path / "b.dcm", [{"number": 1, "name": "x", "color": None,
                                                     "contours": ok + [(ok[0][0], "CLOSED_PLANAR", generate_uid())]}],
                              frame_of_reference_uid=ct["for"])
     with pytest.raises(InputFormatError, match=r"reference 1 image\(s\) that are not in the reference series \(1 of 2"):
-        load_rtstruct(missing, ct["folder"])
+        load_rtstruct(missing, load_reference(missing, ct["folder"]))
     outside = write_rtstruct(tmp_path / "c.dcm", [{"number": 1, "name": "x", "color": None,
                                                     "contours": [(to_world(polygon((20, 18), 6.2), 12, a),
                                                                   "CLOSED_PLANAR", None)]}],
                              frame_of_reference_uid=ct["for"])
     with pytest.raises(GeometryError, match="outside the reference series' slices"):
-        load_rtstruct(outside, ct["folder"])
+        load_rtstruct(outside, load_reference(outside, ct["folder"]))
     with pytest.raises(UsageError, match="reference"):
-        load_rtstruct(missing, None)
+        load_rtstruct(missing, load_reference(missing, None))
     empty = write_rtstruct(tmp_path / "d.dcm", [{"number": 1, "name": "x", "color": None, "contours": []}],
                            frame_of_reference_uid=ct["for"])
     with pytest.raises(EmptyResultError, match="none of the selected ROIs"):
-        load_rtstruct(empty, ct["folder"])
+        load_rtstruct(empty, load_reference(empty, ct["folder"]))
     with pytest.raises(InputFormatError, match="not an RTSTRUCT"):
-        load_rtstruct(next(Path(ct["folder"]).iterdir()), ct["folder"])
+        load_rtstruct(next(Path(ct["folder"]).iterdir()), load_reference(next(Path(ct["folder"]).iterdir()), ct["folder"]))
 
 
 # ------------------------------------------------------------------ real data
@@ -287,7 +288,7 @@ def test_reference_mismatches_are_clean_errors(tmp_path, ct):
 def test_pancreas_rtstruct_volumes_within_one_percent():
     ref_ml = {"Bowel_sm_planCT": 423.0, "LUNG_L": 1381.5, "LUNG_R": 1393.4, "ROI": 645.1, "Stomach_duo_planCT": 273.8}
     t0 = time.perf_counter()
-    parts = load_rtstruct(SHARED / "ct-pancreas" / "rtstruct.dcm", SHARED / "ct-pancreas" / "series")
+    parts = load_rtstruct(SHARED / "ct-pancreas" / "rtstruct.dcm", load_reference(SHARED / "ct-pancreas" / "rtstruct.dcm", SHARED / "ct-pancreas" / "series"))
     elapsed = time.perf_counter() - t0
     assert isinstance(parts, list)  # Bowel, ROI and Stomach overlap
     assert "ROIs overlap" in parts[0].meta["warnings"][0]
@@ -304,7 +305,7 @@ def test_pancreas_rtstruct_volumes_within_one_percent():
 @pytest.mark.shared
 def test_rtutils_mock_data(tmp_path):
     mock = SHARED / "rtutils" / "mock_data"
-    vol = load_rtstruct(mock / "rt.dcm", mock)  # its FoR UID is inconsistent but its image refs match
+    vol = load_rtstruct(mock / "rt.dcm", load_reference(mock / "rt.dcm", mock))  # its FoR UID is inconsistent but its image refs match
     assert vol.kind == "labels" and vol.label_names == {1: "ROI-1"}
     assert any("every image it references" in w for w in vol.meta["warnings"])
     # Independent expectation: both contours (a square with an octagonal hole) filled
@@ -320,7 +321,7 @@ def test_rtutils_mock_data(tmp_path):
     assert int(expected.sum()) == int((vol.data == 1).sum()) == 1443
     for name in ("invalid_reference_rt.dcm", "non_existent_reference_rt.dcm"):
         with pytest.raises(InputFormatError, match=r"not in the reference series \(2 of 3 found\)") as info:
-            load_rtstruct(mock / name, mock)
+            load_rtstruct(mock / name, load_reference(mock / name, mock))
         assert "\n" not in str(info.value)
 
 
@@ -329,11 +330,11 @@ def test_rtutils_mock_data(tmp_path):
 def test_dicompyler_structure_set_needs_its_ct():
     rtss = SHARED / "dicompyler" / "example_data" / "rtss.dcm"
     with pytest.raises(UsageError, match="give the image series it was drawn on"):
-        load_rtstruct(rtss, None)
+        load_rtstruct(rtss, load_reference(rtss, None))
     with pytest.raises(InputFormatError, match=r"97 image\(s\) that are not in the reference series"):
-        load_rtstruct(rtss, rtss.parent)  # only one CT slice ships with it
+        load_rtstruct(rtss, load_reference(rtss, rtss.parent))  # only one CT slice ships with it
     with pytest.raises(GeometryError, match="another Frame of Reference"):
-        load_rtstruct(rtss, SHARED / "ct-pancreas" / "series")
+        load_rtstruct(rtss, load_reference(rtss, SHARED / "ct-pancreas" / "series"))
     rois = rtstruct_rois(rtss)
     assert len(rois) == 10 and rois[0]["name"] == "BODY" and rois[0]["n_contours"] == 141
     assert rois[1]["n_contours"] == 0 and rois[5]["name"] == "Lt Lung"
@@ -358,7 +359,7 @@ def test_oblique_real_slices(tmp_path):
                                               "contours": [(to_world(rect, 1, affine), "CLOSED_PLANAR",
                                                             str(heads[1].SOPInstanceUID))]}],
                         frame_of_reference_uid=generate_uid())
-    vol = load_rtstruct(rt, folder)
+    vol = load_rtstruct(rt, load_reference(rt, folder))
     assert vol.shape == (int(heads[0].Columns), int(heads[0].Rows), 3)
     assert np.allclose(vol.affine, affine, atol=1e-4)
     ijk = np.argwhere(vol.data == 1)

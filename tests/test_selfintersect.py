@@ -15,12 +15,12 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 import phantoms as P
-from mcube.check import check_mesh, topology_counts
+from mcube.mesh.check import check_mesh, topology_counts
 from mcube.model import Mesh, Volume
-from mcube.selfintersect import (TriangleBVH, canonical_vertex_ids, count_self_intersections,
+from mcube.mesh.selfintersect import (TriangleBVH, canonical_vertex_ids, count_self_intersections,
                                  self_intersections, star_vertices)
 from mcube.stages.extract import extract_surface
-from mcube.topology import degenerate_faces, edge_stats, face_components
+from mcube.mesh.topology import degenerate_faces, edge_stats, face_components
 
 CENTER = np.array([12.3, -31.7, 104.2])
 

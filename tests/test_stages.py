@@ -18,7 +18,7 @@ from phantoms import rotation, sphere_sdf
 from mcube.model import Mesh
 from mcube.stages import clean, smooth
 from mcube.stages.extract import extract_surface
-from mcube.topology import degenerate_faces, edge_stats, face_components
+from mcube.mesh.topology import degenerate_faces, edge_stats, face_components
 
 
 # ----------------------------------------------------------------------------
@@ -182,7 +182,7 @@ def test_real_ct_bone_smoothing():
 
 def test_compiled_any_corner_and_grow_match_numpy():
     """topology.any_corner / grow take a compiled pass from 100 k faces: the same answers."""
-    from mcube import topology
+    from mcube.mesh import topology
 
     rng = np.random.default_rng(3)
     n = 60_000

@@ -21,8 +21,8 @@ _LAZY = {
     "write_mesh": ("mcube.io.mesh_write", "write_mesh"),
     "read_mesh": ("mcube.io.mesh_read", "read_mesh"),
     "extract_surface": ("mcube.stages.extract", "extract_surface"),
-    "measure": ("mcube.stages.measure", "measure"),
-    "check_mesh": ("mcube.check", "check_mesh"),
+    "measure": ("mcube.mesh.measure", "measure"),
+    "check_mesh": ("mcube.mesh.check", "check_mesh"),
     "run_extract": ("mcube.job", "run_extract"),
     "McubeError": ("mcube.errors", "McubeError"),
 }

@@ -8,7 +8,7 @@ import typer
 
 
 def run_check(paths: list[Path], *, json_out: bool = False) -> int:
-    from .check import check_mesh
+    from .mesh.check import check_mesh
     from .io.mesh_read import read_mesh
 
     results = []

@@ -123,10 +123,9 @@ def extract(
     opts = ExtractOptions.merged(*layers)
     from .job import run_extract
 
-    rep = run_extract(input, output, opts, report=report, overwrite=overwrite, fmt="." + fmt.lower().lstrip("."),
-                      prefetch=_PROCESS_ENTRY)
+    rep = run_extract(input, output, opts, report=report, overwrite=overwrite, fmt="." + fmt.lower().lstrip("."))
     if preview is not None:
-        from .preview import render_report_meshes
+        from .render.preview import render_report_meshes
 
         render_report_meshes(rep, preview, overwrite=overwrite)
     if json_out:
@@ -182,7 +181,7 @@ def check(
 
 
 # ----------------------------------------------------------------- batch ---
-# `mcube batch` (issue 5). The work is in mcube.batch; this block only parses.
+# `mcube batch` (issue 5). The work is in mcube.batch.run; this block only parses.
 @app.command()
 def batch(
     root: Path = typer.Argument(..., help="Folder of cases: DICOM series (any nesting) and NIfTI/NRRD/MHA files."),
@@ -239,7 +238,7 @@ def batch(
         strict=strict, normals=normals, engine=engine,
     ))
     opts = ExtractOptions.merged(*layers)
-    from .batch import format_plan, run_batch
+    from .batch.run import format_plan, run_batch
 
     res = run_batch(root, output, opts, pattern=pattern, workers=workers, resume=resume, overwrite=overwrite,
                     fmt=fmt, scheduler=scheduler, dry_run=dry_run, html=html)
@@ -256,7 +255,7 @@ def batch(
 
 
 # ------------------------------------------------------ preview, contours ---
-# `mcube preview` and `mcube contours` (issue 8). Work in mcube.preview and
+# `mcube preview` and `mcube contours` (issue 8). Work in mcube.render.preview and
 # mcube.io.rtstruct_write; this block only parses.
 def _size(text: str):
     from .errors import UsageError
@@ -288,7 +287,7 @@ def preview(
     check_writable(output, overwrite)
     wh = _size(size)
     from .io.mesh_read import read_mesh
-    from .preview import render_preview, report_meshes
+    from .render.preview import render_preview, report_meshes
 
     view_list = [v.strip() for v in views.split(",") if v.strip()]
     loaded = []
@@ -337,80 +336,9 @@ def _on_sigterm(signum, frame):
     raise KeyboardInterrupt
 
 
-#: Set by :func:`main` when it is the process's entry point (the console command).
-_PROCESS_ENTRY = False
-
-
 def main(argv: list[str] | None = None) -> None:
-    """The ``mcube`` console command; exits with a documented code (README "Exit codes").
-
-    Run as the process's entry point (``argv`` not given), it ends without
-    the interpreter's teardown (:func:`_exit_now`). Called with an ``argv``
-    list (tests, other Python code) it raises ``SystemExit`` as usual. It also
-    keeps glibc's allocator to one arena then (:func:`_one_malloc_arena`).
-    """
-    global _PROCESS_ENTRY
-    if argv is None:
-        _one_malloc_arena()
-        _PROCESS_ENTRY = True
-    code = _main(sys.argv[1:] if argv is None else argv)
-    if argv is None:
-        _exit_now(code)
-    sys.exit(code)
-
-
-def _exit_now(code: int) -> None:
-    """Everything a normal exit does, then ``os._exit``, skipping only the interpreter's teardown.
-
-    That teardown (numba's and LLVM's compiled modules, every module's
-    objects) took 0.12 s after each ``mcube extract`` of the pancreas CT
-    (2.7 s in all), with nothing left for it to do: the other threads are
-    joined first (the extraction's idle pool is stopped), the streams
-    flushed and the ``atexit`` handlers run.
-    """
-    import atexit
-    import threading
-
-    engine = sys.modules.get("mcube.stages.mc_engine")
-    if engine is not None:
-        engine.stop_threads()
-    shutdown = getattr(threading, "_shutdown", None)
-    if shutdown is not None:
-        # The interpreter's own first step at exit: the thread-exit hooks
-        # (idle concurrent.futures workers of any library are told to leave),
-        # then a join of every other non-daemon thread.
-        shutdown()
-    else:
-        me = threading.current_thread()
-        for t in threading.enumerate():
-            if t is not me and not t.daemon:
-                t.join()
-    atexit._run_exitfuncs()  # (logging's shutdown among them)
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):  # closed or broken pipe: nothing more to say
-            pass
-    os._exit(code)
-
-
-def _one_malloc_arena() -> None:
-    """Have glibc serve every thread from one malloc arena (``M_ARENA_MAX = 1``).
-
-    By default each thread that allocates gets an arena of its own, and
-    memory freed in one arena is not reused by another: the decimation
-    threads (:mod:`mcube.stages.decimate_split`) could not reuse what
-    extraction and smoothing had freed on the main thread. Measured on the
-    512x512x300 CT-like volume: peak 569 -> 549 MB (the serial decimation's
-    548), same wall time. The threads' allocations are few and large, so
-    sharing the arena's lock costs nothing. No-op off glibc.
-    """
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6").mallopt(-8, 1)  # M_ARENA_MAX from malloc.h
-    except (OSError, AttributeError):
-        pass
+    """The ``mcube`` console command; exits with a documented code (README "Exit codes")."""
+    sys.exit(_main(sys.argv[1:] if argv is None else argv))
 
 
 def _usage_error() -> type:

@@ -21,7 +21,7 @@ from .errors import EmptyResultError, UsageError, ValidationError
 from .io.atomic import atomic_write_text, check_writable
 from .model import Mesh, Volume
 from .options import ExtractOptions
-from .pipeline import (MESH_EXTS, MULTI_BODY_EXTS, NORMALS_EXTS, Result, Target, input_stem, inside_count, mesh_labels,
+from .pipeline import (MESH_EXTS, MULTI_BODY_EXTS, NORMALS_EXTS, Result, Target, input_stem, mesh_labels,
                        mesh_one)
 
 log = logging.getLogger("mcube")
@@ -97,14 +97,8 @@ def _targets(volume: Volume | list[Volume], opts: ExtractOptions) -> tuple[list[
 
 
 def run_extract(input_path: str | Path, output: str | Path | None, opts: ExtractOptions, *,
-                report: str | Path | None = None, overwrite: bool = False, fmt: str = ".stl",
-                prefetch: bool = False) -> dict:
-    """Run one extract job and return its report (also written to disk).
-
-    ``prefetch``: read the input in a forked process while this one loads
-    the compiled kernels (:mod:`mcube.io.prefetch`; for a process with no
-    other thread, i.e. the console command).
-    """
+                report: str | Path | None = None, overwrite: bool = False, fmt: str = ".stl") -> dict:
+    """Run one extract job and return its report (also written to disk)."""
     t_start = time.perf_counter()
     input_path = Path(input_path)
     multi_hint = opts.labels is not None or (opts.frame == "all")
@@ -115,27 +109,11 @@ def run_extract(input_path: str | Path, output: str | Path | None, opts: Extract
     t0 = time.perf_counter()
     load_args = dict(frame=opts.frame, spacing=opts.spacing, origin=opts.origin, series_uid=opts.series,
                      kind=opts.kind, reference=opts.reference)
-    volume = counted = None
-    if prefetch:
-        from . import warmup
-        from .io import prefetch as fetch
+    from .io.load import load_volume
 
-        # A plain intensity extraction's inside-voxel count (for the report) is
-        # made in the child too, which is idle while this process loads numba.
-        plain = opts.label is None and opts.labels is None and not (opts.fill_holes or opts.hollow_mm)
-        then = (lambda v: inside_count(v, opts.iso, opts.inside) if isinstance(v, Volume) else None) if plain else None
-        pending = fetch.start(input_path, then, **load_args) if fetch.worth_it(input_path) else None
-        if pending is not None:
-            warmup.load_extraction_kernels()
-            volume, counted = pending.result(), pending.extra
-    if volume is None:
-        from .io.load import load_volume
-
-        volume = load_volume(input_path, **load_args)
+    volume = load_volume(input_path, **load_args)
     load_s = time.perf_counter() - t0
     targets, multi = _targets(volume, opts)
-    if counted is not None and len(targets) == 1 and targets[0].volume is volume and targets[0].label is None:
-        targets[0].voxels = counted
     plan = plan_outputs(input_path, output, multi, report, fmt)
     for p in _planned_files(plan, targets):
         check_writable(p, overwrite)
@@ -154,8 +132,6 @@ def run_extract(input_path: str | Path, output: str | Path | None, opts: Extract
     volume = None
     while pending:
         tgt = pending.pop(0)
-        for r in results:
-            r.settle()  # one measurement in flight at a time
         try:
             results.append(mesh_one(tgt, opts, release=True, normals=plan.ext in NORMALS_EXTS))
         except EmptyResultError as exc:
@@ -177,8 +153,6 @@ def run_extract(input_path: str | Path, output: str | Path | None, opts: Extract
     planned = [p for p in _planned_files(plan, targets) if not p.exists()]
     try:
         written = _write_meshes(plan, meshes, good, opts)
-        for r in results:
-            r.settle()  # the deviations were measured while the meshes were written
         rep = _report(input_path, header, opts, results, written, load_s, time.perf_counter() - t_start, multi)
         atomic_write_text(plan.report_path, json.dumps(rep, indent=2, default=_json_default) + "\n")
     except BaseException:

@@ -31,18 +31,6 @@ class Result:
     mesh: Mesh
     report: dict
     raw: Mesh | None = None
-    #: completes ``report`` with the deviation still being measured in a thread
-    _pending: object = None
-
-    def settle(self) -> "Result":
-        """Wait for the measurement still running (the deviation) and put it in the report.
-
-        The job writes the mesh files meanwhile; a report is complete only after this.
-        """
-        if self._pending is not None:
-            pending, self._pending = self._pending, None
-            pending()
-        return self
 
 
 @dataclass
@@ -56,8 +44,6 @@ class Target:
     name: str | None = None
     color: tuple | None = None
     report_label: int | None = None  # id shown in the report when not extracting by label
-    #: ``(iso, inside, voxels inside)`` counted ahead (:func:`inside_count`), used when iso and side match
-    voxels: tuple | None = None
 
 
 def input_stem(path: Path) -> str:
@@ -69,7 +55,7 @@ def input_stem(path: Path) -> str:
 
 
 def stage_record(name: str, t0: float, mesh: Mesh) -> dict:
-    from .stages.measure import signed_volume
+    from .mesh.measure import signed_volume
 
     return {
         "name": name,
@@ -77,14 +63,6 @@ def stage_record(name: str, t0: float, mesh: Mesh) -> dict:
         "faces": mesh.n_faces,
         "volume_mm3": signed_volume(mesh.vertices, mesh.faces),
     }
-
-
-def inside_count(volume: Volume, iso: float | None, inside: str | None) -> tuple:
-    """``(iso, inside, voxels inside)`` of a plain intensity extraction (for :attr:`Target.voxels`)."""
-    from .stages.extract import resolve_iso
-
-    iso, inside = resolve_iso(volume, iso, inside)
-    return iso, inside, inside_voxel_count(volume, iso, inside, None)
 
 
 def inside_voxel_count(volume: Volume, iso: float, inside: str, label: int | None) -> int:
@@ -117,11 +95,6 @@ class Processed:
     reference: Mesh
     #: the final mesh's print-readiness check when the guarded stages ran it
     check: object = None
-    #: Future of the reference's :class:`~mcube.stages.deviation.PreparedSurface`
-    prepared_reference: object = None
-    #: (mesh, Future of its deviation) started while the guard checked that mesh
-    #: (:func:`mcube.stages.deviation.in_background`); used when it is ``mesh``
-    deviation: tuple | None = None
 
 
 def process_mesh(mesh: Mesh, opts: ExtractOptions, *, label_map: bool = False) -> Processed:
@@ -148,42 +121,13 @@ def process_mesh(mesh: Mesh, opts: ExtractOptions, *, label_map: bool = False) -
                       "max_error_mm": opts.max_error_mm}
     if iterations <= 0 and decimation is None:
         return Processed(mesh, stages, warnings, reference)
-    prepared = None
-
-    def prepare_reference():
-        # The reference's half of the deviation measurement depends on it
-        # alone: prepared in a thread while decimation runs (see mcube.warmup).
-        nonlocal prepared
-        from .stages.deviation import prepare_in_background
-
-        prepared = prepare_in_background(reference)
-
-    measuring = None
-
-    def measure_candidate(candidate: Mesh):
-        # The guard's last check of a repaired mesh (0.1 s on 424 k faces) and
-        # the deviation of that mesh (0.4 s) are independent: the measurement
-        # starts now and is kept if the check passes (the usual case).
-        nonlocal measuring
-        from .stages.deviation import in_background
-
-        if measuring is not None:
-            measuring[1].exception()  # a candidate that failed its check: let it finish first
-        fut = in_background(candidate, reference, prepared)
-        measuring = None if fut is None else (candidate, fut)
-
     from .stages.guard import smooth_and_decimate
 
-    g = smooth_and_decimate(mesh, smooth_iterations=iterations, pass_band=opts.pass_band, decimation=decimation,
-                            while_decimating=prepare_reference if opts.deviation else None,
-                            warm_deviation=opts.deviation, on_candidate=measure_candidate if opts.deviation else None)
+    g = smooth_and_decimate(mesh, smooth_iterations=iterations, pass_band=opts.pass_band, decimation=decimation)
     stages += g.stages
     warnings += g.warnings
     g.check.seconds = round(g.check_seconds, 4)
-    if measuring is not None and measuring[0] is not g.mesh:
-        measuring[1].exception()
-        measuring = None
-    return Processed(g.mesh, stages, warnings, reference, g.check, prepared, measuring)
+    return Processed(g.mesh, stages, warnings, reference, g.check)
 
 
 #: Output formats that store vertex normals (STL and 3MF carry none, or facet normals from the winding).
@@ -210,12 +154,7 @@ def mesh_one(target: Target, opts: ExtractOptions, *, release: bool = False, nor
         label = None
     else:
         label = target.label
-    if opts.hollow_mm:
-        voxels = None
-    elif target.voxels is not None and label is None and not opts.fill_holes and target.voxels[:2] == (iso, inside):
-        voxels = target.voxels[2]
-    else:
-        voxels = inside_voxel_count(vol, iso, inside, label)
+    voxels = None if opts.hollow_mm else inside_voxel_count(vol, iso, inside, label)
     t0 = time.perf_counter()
     raw = extract_surface(vol, iso, inside=inside, label=label, engine=opts.engine)
     stages.append(stage_record("extract", t0, raw))
@@ -246,8 +185,6 @@ def mesh_labels(volume: Volume, targets: list[Target], opts: ExtractOptions, *, 
     per_label_s = (time.perf_counter() - t0) / max(len(found), 1)
     results = []
     for lm in found:
-        if results:
-            results[-1].settle()  # one measurement in flight at a time
         tgt = by_label[lm.label]
         stage = {"name": "extract", "seconds": round(per_label_s, 4), "faces": lm.mesh.n_faces,
                  "volume_mm3": _signed_volume(lm.mesh), "mask_sigma_mm": lm.sigma_mm, "mask_level": lm.level}
@@ -259,7 +196,7 @@ def mesh_labels(volume: Volume, targets: list[Target], opts: ExtractOptions, *, 
 
 
 def _signed_volume(mesh: Mesh) -> float:
-    from .stages.measure import signed_volume
+    from .mesh.measure import signed_volume
 
     return signed_volume(mesh.vertices, mesh.faces)
 
@@ -268,8 +205,8 @@ def finish_mesh(raw: Mesh, stages: list[dict], opts: ExtractOptions, *, target: 
                 voxel_volume_mm3: float | None, normals_field: Volume | None, label_map: bool = False,
                 normals: bool = True) -> Result:
     """Post-process an extracted surface, then validate, measure and build its report entry."""
-    from .check import check_mesh
-    from .stages.measure import measure
+    from .mesh.check import check_mesh
+    from .mesh.measure import measure
 
     done = process_mesh(raw, opts, label_map=label_map)
     mesh, post, warnings, reference, chk = done.mesh, done.stages, done.warnings, done.reference, done.check
@@ -277,11 +214,11 @@ def finish_mesh(raw: Mesh, stages: list[dict], opts: ExtractOptions, *, target: 
     shown = target.label if target.label is not None else target.report_label
     mesh = mesh.copy_with(label=shown, name=target.name, color=target.color)
     if opts.normals == "gradient" and normals_field is not None:
-        from .stages.normals import gradient_normals
+        from .mesh.normals import gradient_normals
 
         mesh.normals = gradient_normals(mesh, normals_field, inside=inside)
     elif opts.normals != "none" and normals:
-        from .stages.normals import mesh_normals
+        from .mesh.normals import mesh_normals
 
         mesh.normals = mesh_normals(mesh)
     t0 = time.perf_counter()
@@ -295,31 +232,14 @@ def finish_mesh(raw: Mesh, stages: list[dict], opts: ExtractOptions, *, target: 
     rep["self_intersections"] = getattr(chk, "self_intersections", None)
     stages.append({"name": "validate", "seconds": round(time.perf_counter() - t0, 4), "faces": mesh.n_faces,
                    "volume_mm3": rep["volume_mm3"]})
-    pending = labelled = None
     if opts.deviation and reference is not mesh:
-        from .stages.deviation import in_background, surface_deviation
+        from .mesh.deviation import surface_deviation
 
-        def record(dmax, dmean, seconds):
-            into = labelled if labelled is not None else rep  # (the report entry, once labelled)
-            into["max_deviation_mm"], into["mean_deviation_mm"] = float(dmax), float(dmean)
-            stages.append({"name": "deviation", "seconds": round(seconds, 4),
-                           "faces": mesh.n_faces, "volume_mm3": rep["volume_mm3"]})
-
-        # Measured in a thread while the mesh is written (started earlier
-        # still, while the guard checked this mesh, when it could be).
-        fut = done.deviation[1] if done.deviation is not None else \
-            in_background(mesh, reference, done.prepared_reference)
-        if fut is not None:
-            rep["max_deviation_mm"] = rep["mean_deviation_mm"] = None
-
-            def pending_deviation():
-                record(*fut.result())
-
-            pending = pending_deviation
-        else:
-            t0 = time.perf_counter()
-            prepared = done.prepared_reference.result() if done.prepared_reference is not None else None
-            record(*surface_deviation(mesh, reference, prepared_b=prepared), time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        dmax, dmean = surface_deviation(mesh, reference)
+        rep["max_deviation_mm"], rep["mean_deviation_mm"] = float(dmax), float(dmean)
+        stages.append({"name": "deviation", "seconds": round(time.perf_counter() - t0, 4),
+                       "faces": mesh.n_faces, "volume_mm3": rep["volume_mm3"]})
     else:
         rep["max_deviation_mm"] = rep["mean_deviation_mm"] = 0.0 if not post else None
     rep["raw_volume_mm3"] = stages[[s["name"] for s in stages].index("extract")]["volume_mm3"]
@@ -329,8 +249,8 @@ def finish_mesh(raw: Mesh, stages: list[dict], opts: ExtractOptions, *, target: 
     rep["stages"] = stages
     rep["warnings"] = warnings
     if shown is not None or target.name is not None:
-        rep = labelled = {"label": shown, "name": target.name, **rep}
-    return Result(mesh=mesh, report=rep, raw=raw, _pending=pending)
+        rep = {"label": shown, "name": target.name, **rep}
+    return Result(mesh=mesh, report=rep, raw=raw)
 
 
 def _volume_stages(vol: Volume, iso, inside, label, opts):

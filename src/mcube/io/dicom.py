@@ -70,7 +70,7 @@ import numpy as np
 
 from ..errors import GeometryError, InputFormatError, InputNotFoundError, ResourceError, UsageError
 from ..model import Volume
-from .load import check_memory
+from .common import check_memory
 from .dicom_scan import (
     DicomScan,
     SeriesInfo,

@@ -66,24 +66,9 @@ SCAN_TAGS = [
 
 
 def import_pydicom():
-    """``import pydicom``, without the ``requests`` import it does not need.
+    """``import pydicom`` (one place, so readers that only may need it import it lazily)."""
+    import pydicom
 
-    pydicom's example-data downloader imports ``requests`` (and urllib3,
-    charset_normalizer...) when the package loads: 70-90 ms of a 0.3 s
-    series load, for a feature mcube never uses (pydicom falls back to
-    urllib when ``requests`` is missing). The block lasts only for the
-    first import, and only when ``requests`` is not loaded already.
-    """
-    if "pydicom" in sys.modules:
-        return sys.modules["pydicom"]
-    blocked = "requests" not in sys.modules
-    if blocked:
-        sys.modules["requests"] = None  # type: ignore[assignment] - makes `import requests` fail fast
-    try:
-        import pydicom
-    finally:
-        if blocked and sys.modules.get("requests", 0) is None:
-            del sys.modules["requests"]
     return pydicom
 
 

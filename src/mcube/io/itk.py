@@ -33,7 +33,7 @@ import numpy as np
 
 from ..errors import InputFormatError, InputNotFoundError
 from ..model import Volume
-from .load import affine_from_itk, check_affine, check_memory, infer_kind, replace_nonfinite, select_frames
+from .common import affine_from_itk, check_affine, check_memory, infer_kind, replace_nonfinite, select_frames
 
 
 class _BufferOwner:

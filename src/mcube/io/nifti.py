@@ -28,12 +28,12 @@ Values
 
 Dimensions
     Trailing singleton dimensions are dropped. 4-D images are frame series
-    (see :func:`mcube.io.load.select_frames`); 2-D and 5-D+ images are
+    (see :func:`mcube.io.common.select_frames`); 2-D and 5-D+ images are
     refused with :class:`~mcube.errors.InputFormatError`.
 
 Kind
     ``intent_code`` NIFTI_INTENT_LABEL (1002) means labels; otherwise
-    :func:`mcube.io.load.infer_kind` decides.
+    :func:`mcube.io.common.infer_kind` decides.
 """
 from __future__ import annotations
 
@@ -49,7 +49,7 @@ import numpy as np
 
 from ..errors import InputFormatError, InputNotFoundError
 from ..model import Volume
-from .load import (
+from .common import (
     check_affine,
     check_memory,
     infer_kind,

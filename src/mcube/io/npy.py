@@ -18,7 +18,7 @@ import numpy as np
 
 from ..errors import InputFormatError, InputNotFoundError, UsageError
 from ..model import Volume
-from .load import check_memory, infer_kind, native_byte_order, replace_nonfinite, select_frames
+from .common import check_memory, infer_kind, native_byte_order, replace_nonfinite, select_frames
 
 
 def _three_floats(values, what: str, positive: bool) -> np.ndarray:

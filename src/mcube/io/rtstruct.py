@@ -188,50 +188,32 @@ def _contour_refs(contour) -> list[str]:
     return [str(r.ReferencedSOPInstanceUID) for r in contour.get("ContourImageSequence", []) if r.get("ReferencedSOPInstanceUID")]
 
 
-def _load_reference(reference, ds, rois: list[dict], refs: set[str], warnings: list[str]) -> Volume:
-    """The reference image series as a Volume, checked against the RTSTRUCT.
-
-    The UID checks run on the headers before any pixel is decoded, so a wrong
-    reference fails fast.
-    """
+def _check_reference(reference, ds, rois: list[dict], refs: set[str], warnings: list[str]) -> Volume:
+    """The reference image (a loaded Volume), checked against the RTSTRUCT."""
     if reference is None:
         raise UsageError(
             "an RTSTRUCT holds contours only, not a voxel grid; give the image series it was drawn on "
             "as the reference (--reference FOLDER)"
         )
-    if isinstance(reference, Volume):
-        _check_match(ds, rois, _uids(reference.meta.get("sop_instance_uids")),
-                     str(reference.meta.get("frame_of_reference_uid") or ""), refs, warnings)
-        return reference
-    from .dicom import load_dicom
-    from .dicom_scan import is_dicom, scan_dicom
-
-    path = Path(reference)
-    if not path.exists():
-        raise InputNotFoundError(f"reference {path} not found")
-    if path.is_file() and not is_dicom(path):
-        # A NIfTI/NRRD reference: geometry only, no UIDs to match.
-        from .load import load_volume
-
-        vol = load_volume(path)
-        if isinstance(vol, list):
-            raise UsageError(f"reference {path} is 4-D; give a 3-D image series")
-        _check_match(ds, rois, set(), "", refs, warnings)
-        return vol
-    scan = scan_dicom(path)
-    if not scan.series:
-        raise InputNotFoundError(f"no DICOM image series in reference {path}")
-    chosen = next(s for s in scan.series if s.series_uid == _choose_series(scan, ds, refs, path))
-    _check_match(ds, rois, _uids(h.sop_instance_uid for h in chosen.headers),
-                 str(chosen.frame_of_reference_uid or ""), refs, warnings)
-    vol = load_dicom(path, series_uid=chosen.series_uid, scan=scan)
+    if not isinstance(reference, Volume):
+        raise TypeError("the reference must be a loaded Volume (mcube.io.load.load_reference loads one)")
+    _check_match(ds, rois, _uids(reference.meta.get("sop_instance_uids")),
+                 str(reference.meta.get("frame_of_reference_uid") or ""), refs, warnings)
     # Mention what the loader had to repair (gaps, tilt) once, as context.
-    warnings.extend(f"reference: {w}" for w in vol.meta.get("warnings", []))
-    return vol
+    warnings.extend(f"reference: {w}" for w in reference.meta.get("warnings", []))
+    return reference
 
 
 def _uids(values) -> set[str]:
     return {str(u) for u in (values or []) if u}
+
+
+def choose_reference_series(rtstruct_path: str | Path, scan, folder: Path) -> str:
+    """SeriesInstanceUID of the image series (of a :func:`~mcube.io.dicom_scan.scan_dicom` result)
+    that the RTSTRUCT at ``rtstruct_path`` was drawn on."""
+    ds, _ = _read(rtstruct_path)
+    refs = {u for r in _roi_table(ds) for c in r["contours"] for u in _contour_refs(c)}
+    return _choose_series(scan, ds, refs, Path(folder))
 
 
 def _choose_series(scan, ds, refs: set[str], path: Path) -> str:
@@ -443,7 +425,7 @@ def _select_rois(rois: list[dict], wanted: Sequence[int | str] | None) -> list[d
 
 
 def load_rtstruct_rois(
-    path: str | Path, reference: str | Path | Volume | None, rois: Sequence[int | str] | None = None
+    path: str | Path, reference: Volume | None, rois: Sequence[int | str] | None = None
 ) -> list[Volume]:
     """Rasterise each ROI of an RTSTRUCT onto its reference image grid.
 
@@ -451,12 +433,12 @@ def load_rtstruct_rois(
     ----------
     path : path
         The RTSTRUCT file (or a folder holding exactly one).
-    reference : path or Volume
-        The image series the structures were drawn on: a DICOM folder (or one
-        file of the series; the series the RTSTRUCT references is picked), an
-        already loaded :class:`Volume` (its ``meta["sop_instance_uids"]`` and
-        ``meta["frame_of_reference_uid"]`` are checked when present), or a
-        NIfTI/NRRD image on the same grid (placed by position only).
+    reference : Volume
+        The image the structures were drawn on, loaded
+        (:func:`mcube.io.load.load_reference` picks and loads the series of a
+        folder); its ``meta["sop_instance_uids"]`` and
+        ``meta["frame_of_reference_uid"]`` are checked when present (a
+        NIfTI/NRRD image on the same grid is placed by position only).
     rois : sequence of int or str, optional
         ROI Numbers or ROI Names (case-insensitive) to load; default all.
 
@@ -485,7 +467,7 @@ def load_rtstruct_rois(
     selected = _select_rois(all_rois, rois)
     refs = {u for r in selected for c in r["contours"] for u in _contour_refs(c)}
     warnings: list[str] = []
-    ref = _load_reference(reference, ds, selected, refs, warnings)
+    ref = _check_reference(reference, ds, selected, refs, warnings)
     shape = tuple(int(s) for s in ref.shape)
     inv = np.linalg.inv(ref.affine)
     if ref.meta.get("resampled"):
@@ -531,7 +513,7 @@ def load_rtstruct_rois(
 
 
 def load_rtstruct(
-    path: str | Path, reference: str | Path | Volume | None, rois: Sequence[int | str] | None = None
+    path: str | Path, reference: Volume | None, rois: Sequence[int | str] | None = None
 ) -> Volume | list[Volume]:
     """Load an RTSTRUCT the way the pipeline meshes it by default.
 

@@ -340,8 +340,8 @@ def load_structures(paths: Sequence[str | os.PathLike], *, labels: str | None = 
     names : sequence of str, optional
         ROI names, one per resulting structure, in order.
     """
-    from ..io.load import load_volume
-    from ..io.mesh_read import READERS, read_mesh
+    from .load import load_volume
+    from .mesh_read import READERS, read_mesh
     from ..labels import LabelTable, resolve_labels
 
     out: list[Mesh | Volume] = []

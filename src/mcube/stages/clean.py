@@ -1,6 +1,6 @@
 """Component cleanup and degenerate-face repair.
 
-Components are found on the vertex graph (:func:`mcube.topology.face_components`)
+Components are found on the vertex graph (:func:`mcube.mesh.topology.face_components`)
 and measured with one vectorised signed-volume sum per component. A
 component with negative signed volume is the inner wall of a hollow object -
 the marrow cavity of a bone, a sinus inside the skull: its triangles face
@@ -19,7 +19,7 @@ import numpy as np
 
 from ..errors import UsageError
 from ..model import Mesh
-from ..topology import face_components, largest_span
+from ..mesh.topology import face_components, largest_span
 
 log = logging.getLogger("mcube")
 
@@ -300,7 +300,7 @@ def drop_degenerate(mesh: Mesh, *, rel_eps: float = 1e-12) -> Mesh:
     F = _merge_zero_edges(V, F, eps)
     F = F[_distinct(F)]
     for _ in range(8):
-        # same zero-area test as mcube.topology.degenerate_faces
+        # same zero-area test as mcube.mesh.topology.degenerate_faces
         F, flipped = _flip_caps(V, F, rel_eps * scale * scale)
         if not flipped:
             break

@@ -60,7 +60,7 @@ import numpy as np
 
 from ..errors import UsageError
 from ..model import Mesh
-from ..topology import all_corners, largest_span
+from ..mesh.topology import all_corners, largest_span
 
 log = logging.getLogger("mcube")
 
@@ -480,7 +480,7 @@ def _collapse_sweep(it, agg, stop_at, V, F, S, st, cos2_fold, cos2_turn, min_n2,
                     nz = e1x * e2y - e1y * e2x
                     ln2 = nx * nx + ny * ny + nz * nz
                     if ln2 <= min_n2:
-                        turn_bad = True  # ours: a speck of a face (mcube.topology.degenerate_faces)
+                        turn_bad = True  # ours: a speck of a face (mcube.mesh.topology.degenerate_faces)
                     f0, f1, f2 = err[f, 4], err[f, 5], err[f, 6]
                     dn = nx * f0 + ny * f1 + nz * f2
                     if f0 * f0 + f1 * f1 + f2 * f2 > 0.0:
@@ -601,8 +601,8 @@ def _collapse_sweep(it, agg, stop_at, V, F, S, st, cos2_fold, cos2_turn, min_n2,
 def _ring_topology(F, vstart, vcount, refs, border, keep, with_fans):  # pragma: no cover - compiled
     """Edge and vertex topology in one pass over the vertex rings (``refs``).
 
-    The counts of :func:`mcube.topology.edge_stats` and
-    :func:`mcube.topology.nonmanifold_vertices`: each undirected edge is
+    The counts of :func:`mcube.mesh.topology.edge_stats` and
+    :func:`mcube.mesh.topology.nonmanifold_vertices`: each undirected edge is
     counted at its lower vertex, where every face using it is seen, and a
     vertex is non-manifold when its faces, linked across the edges through
     it, form more than one fan. Flags (in place) the vertices on open edges
@@ -745,7 +745,7 @@ def _bind_helpers():
         from .._numba import numba
 
         # the exact point-to-triangle distance lives in deviation.py (already compiled there)
-        from .deviation import _closest_sq
+        from ..mesh.deviation import _closest_sq
 
         _closest_sq_jit = _closest_sq
 
@@ -1132,9 +1132,6 @@ def decimate(
         Q0 = np.ascontiguousarray(quadrics[kept])
     split = _split()
     if max_error_mm is None and F0.shape[0] >= split.MIN_FACES and split.REGIONS > 1:
-        from .. import warmup
-
-        warmup.load_decimation_kernels()  # first calls on this thread: numba's are not thread-safe
         run = split.split_run(V0, F0, locked, target, float(aggressiveness), Q0, _run, _defects)
     elif max_error_mm is None:
         run = _run(V0, F0, locked, target, float(aggressiveness), Q0)
@@ -1168,7 +1165,7 @@ def decimate(
         msg = f"decimation stopped at {reached:.1%} reduction (asked {asked:.1%}) to keep the surface closed and manifold"
         # A closed component cannot go below a tetrahedron without vanishing.
         if F.shape[0]:
-            from ..topology import face_components
+            from ..mesh.topology import face_components
 
             _, lab = face_components(F, V.shape[0])
             n_tet = int(np.count_nonzero(np.bincount(lab) == 4))
@@ -1264,7 +1261,7 @@ def _bounded_run(V0, F0, locked, target, n_in, agg, max_error, dev, Q0=None):
 
 def min_face_n2(V0: np.ndarray) -> float:
     """The kernel's ``min_n2`` for a mesh: 1000 times the area below which
-    :func:`mcube.topology.degenerate_faces` calls a face degenerate, squared twice."""
+    :func:`mcube.mesh.topology.degenerate_faces` calls a face degenerate, squared twice."""
     scale = largest_span(V0) if V0.shape[0] else 1.0
     return (1e-9 * scale * scale) ** 2
 
@@ -1362,7 +1359,7 @@ class _Defects:
 
 
 def _defects(F: np.ndarray, nv: int) -> _Defects:
-    """The counts :mod:`mcube.topology` reports, from the compiled one-pass kernel."""
+    """The counts :mod:`mcube.mesh.topology` reports, from the compiled one-pass kernel."""
     if F.size == 0:
         return _Defects(0, 0, 0, 0)
     counts = _jit(_topology_kernel)(np.ascontiguousarray(F, dtype=np.int64), int(nv))[2]

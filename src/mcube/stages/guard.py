@@ -56,7 +56,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..model import Mesh
-from ..topology import any_corner, grow
+from ..mesh.topology import any_corner, grow
 
 log = logging.getLogger("mcube")
 
@@ -73,7 +73,7 @@ class Guarded:
     """What :func:`smooth_and_decimate` produced."""
 
     mesh: Mesh
-    check: object  # mcube.check.CheckResult of ``mesh``
+    check: object  # mcube.mesh.check.CheckResult of ``mesh``
     stages: list[dict] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     restored_vertices: int = 0
@@ -85,7 +85,7 @@ class _Shells:
     """The input's face components and their volumes, computed once per guard run."""
 
     def __init__(self, source: Mesh):
-        from ..topology import face_components
+        from ..mesh.topology import face_components
         from .clean import component_volumes
 
         self.n, self.face_label = face_components(source.faces, source.n_vertices)
@@ -149,7 +149,7 @@ def _smoothing_crossings(smoothed: Mesh, region: np.ndarray) -> np.ndarray:
     collapses cannot remove them. Only the faces around the defects are
     tested, so this costs milliseconds.
     """
-    from ..selfintersect import self_intersections
+    from ..mesh.selfintersect import self_intersections
 
     near = grow(region, smoothed.faces, 1)
     sub = smoothed.faces[any_corner(near, smoothed.faces)]
@@ -295,7 +295,7 @@ def _defect_region(out: Mesh, chk, source: Mesh, vertex_map: np.ndarray | None, 
 
 
 def _stage(name: str, seconds: float, mesh: Mesh, **extra) -> dict:
-    from .measure import signed_volume
+    from ..mesh.measure import signed_volume
 
     rec = {"name": name, "seconds": round(seconds, 4), "faces": mesh.n_faces,
            "volume_mm3": signed_volume(mesh.vertices, mesh.faces)}
@@ -304,8 +304,7 @@ def _stage(name: str, seconds: float, mesh: Mesh, **extra) -> dict:
 
 
 def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: float = 0.1,
-                        decimation: dict | None = None, max_rounds: int = MAX_ROUNDS,
-                        while_decimating=None, warm_deviation: bool = False, on_candidate=None) -> Guarded:
+                        decimation: dict | None = None, max_rounds: int = MAX_ROUNDS) -> Guarded:
     """Taubin-smooth and decimate ``mesh``, then verify and repair locally.
 
     Parameters
@@ -321,19 +320,6 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
         (``reduction``, ``target_faces``, ``max_error_mm``); ``None``: no decimation.
     max_rounds : int
         Repair rounds before falling back to the input surface.
-    while_decimating : callable, optional
-        Called once, right before the decimation starts: decimation leaves
-        CPU to spare (:mod:`mcube.warmup`), so a caller can start background
-        work then.
-    warm_deviation : bool
-        Also load the deviation's kernels during the decimation (the caller
-        measures it next); the check's are always loaded then
-        (:mod:`mcube.warmup`).
-    on_candidate : callable, optional
-        Called with a repaired mesh that will be the result unless its
-        (incremental) check finds a problem, right before that check: the
-        caller can start measuring it meanwhile. The result is that very
-        object when the bet holds (``Guarded.mesh is candidate``).
 
     Returns
     -------
@@ -342,7 +328,7 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
         records (smooth, decimate, validate), warnings and how many input
         vertices were put back.
     """
-    from ..check import check_mesh
+    from ..mesh.check import check_mesh
 
     stages: list[dict] = []
     warnings: list[str] = []
@@ -353,14 +339,6 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
     # (at its smoothed position), 2 put back where the input had it.
     level = np.zeros(mesh.n_vertices, dtype=np.int8)
     shells = None
-    loading = None
-    if decimation is not None and smooth_iterations > 0:
-        # The decimation's kernels (0.1 s to load, GIL-bound), and the check's
-        # and deviation's when the threading layer allows, load in a thread
-        # while the smoothing kernels run without the GIL (mcube.warmup).
-        from .. import warmup
-
-        loading = warmup.load_early(warm_deviation)
     if smooth_iterations > 0:
         from .clean import component_volumes
         from .smooth import taubin
@@ -379,7 +357,6 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
 
     dec_warnings: list[str] = []
     target = None
-    warm = None
     first_pass, goal = decimation, _face_goal(decimation, mesh.n_faces)
     if goal is not None and goal < CASCADE_FROM * mesh.n_faces:
         # A deep reduction in one pass makes collapse clusters of ~20 input
@@ -396,7 +373,7 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
 
     def run(frozen):
         """Decimate the (partly restored) smoothed surface from scratch and check it in full."""
-        nonlocal dec_warnings, target, warm
+        nonlocal dec_warnings, target
         if decimation is None:
             out, vmap = smoothed, None
         else:
@@ -406,25 +383,8 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
             res = timed("decimate", decimate, smoothed, frozen=frozen if frozen.any() else None, verify=False,
                         **first_pass)
             out, vmap, dec_warnings, target = res.mesh, res.vertex_map, list(res.warnings), res.target_faces
-        if warm is not None:  # before any parallel kernel of ours (see mcube.warmup)
-            timed("decimate", warm.result)
-            warm = None
         return out, vmap, timed("check", check_mesh, out, locate=True)
 
-    if decimation is not None:
-        # The collapse kernels run without the GIL and leave CPU to spare:
-        # load the check's (and deviation's) compiled kernels meanwhile, once
-        # the decimation's own are in (numba loads one kernel at a time).
-        from .. import warmup
-
-        if loading is not None:
-            loading.decimation.wait()  # (a failed load is retried below, where its error is raised)
-        warmup.load_decimation_kernels()
-        if while_decimating is not None:
-            while_decimating()
-        warm = loading.done if loading is not None and loading.warms else warmup.start(deviation=warm_deviation)
-    elif while_decimating is not None:
-        while_decimating()
     out, vmap, chk = run(level > 0)
     rounds = 0
     spliced = False
@@ -452,10 +412,6 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
         sp = splice(smoothed, out, vmap, region) if vmap is not None else _moved(smoothed, out, region)
         level[sp.split & (level == 0)] = 1
         timer["decimate" if decimation is not None else "smooth"] += time.perf_counter() - t0
-        aim = goal if goal is not None else target
-        if on_candidate is not None and first_pass is decimation and (aim is None or not _misses(sp.mesh.n_faces, aim)):
-            # the result if the check below passes: no top-up follows a repair that meets the goal
-            on_candidate(sp.mesh)
         new_chk = timed("check", check_mesh, sp.mesh, locate=True, changed=sp.changed,
                         known_pairs=_known_pairs(chk, sp.kept_faces), tree_order=_tree_order(chk, sp))
         log.debug("guard round %d: %s around %d vertices -> %d vertices out of the decimation, %d put back -> %s",

@@ -178,7 +178,7 @@ def hollow(volume: Volume, wall_mm: float, *, level: float | None = None, inside
 
 def _signed_distances(idx, m, affine, vertices, faces) -> np.ndarray:
     """Exact distance from voxel centres ``idx`` (flat, in ``m``) to the mesh; negative inside ``m``."""
-    from .deviation import point_mesh_distance
+    from ..mesh.deviation import point_mesh_distance
 
     out = np.empty(idx.size, dtype=np.float64)
     for b0 in range(0, idx.size, _BATCH):

@@ -246,7 +246,7 @@ def _blur(mask: np.ndarray, sigma_vox: np.ndarray) -> np.ndarray:
 
 
 def _volume(mesh: Mesh) -> float:
-    from .measure import signed_volume
+    from ..mesh.measure import signed_volume
 
     return signed_volume(mesh.vertices, mesh.faces)
 
@@ -307,7 +307,7 @@ def _match_level(field: _LevelField, target: float, grad_per_mm: float) -> tuple
     if m is None:
         cand = t_min
     else:
-        from .measure import surface_area
+        from ..mesh.measure import surface_area
 
         cand = 0.5 + e_prev * grad_per_mm / max(surface_area(m.vertices, m.faces), 1e-12)
     if e_prev > 0:  # too large: the root lies above 0.5

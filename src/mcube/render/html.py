@@ -21,7 +21,7 @@ import os
 from pathlib import Path
 from typing import Sequence
 
-from .io.atomic import atomic_write_text
+from ..io.atomic import atomic_write_text
 
 log = logging.getLogger("mcube")
 
@@ -111,7 +111,7 @@ def case_preview(outdir: Path, row: dict, *, size: tuple[int, int] = PREVIEW_SIZ
     A case whose meshes cannot be read or drawn gets no preview and a log
     line; the page shows "no preview" for it instead of failing the report.
     """
-    from .errors import McubeError
+    from ..errors import McubeError
     from .preview import render_preview, report_meshes
 
     outputs = row.get("outputs") or []

@@ -1,7 +1,7 @@
 """Mesh topology primitives shared by the stages and by ``mcube check``.
 
 All functions are vectorised over the face array or delegate to the
-compiled kernels of :mod:`mcube.check` (imported on first use, so importing
+compiled kernels of :mod:`mcube.mesh.check` (imported on first use, so importing
 this module stays cheap); on a million faces they take well under 0.1 s.
 """
 from __future__ import annotations
@@ -107,7 +107,7 @@ class EdgeStats:
 
 
 def edge_stats(faces: np.ndarray, n_vertices: int | None = None) -> EdgeStats:
-    """Edge counts of a triangle mesh (one compiled pass, :func:`mcube.check.topology_counts`)."""
+    """Edge counts of a triangle mesh (one compiled pass, :func:`mcube.mesh.check.topology_counts`)."""
     from .check import topology_counts
 
     faces = np.asarray(faces, dtype=np.int64)
@@ -122,7 +122,7 @@ def nonmanifold_vertices(faces: np.ndarray, n_vertices: int) -> int:
     """Vertices whose incident faces do not form a single fan (a "bow tie").
 
     Degenerate faces (a repeated index) are not part of any fan. Delegates
-    to the compiled per-vertex pass of :func:`mcube.check.topology_counts`.
+    to the compiled per-vertex pass of :func:`mcube.mesh.check.topology_counts`.
     """
     from .check import topology_counts
 
@@ -135,7 +135,7 @@ def face_components(faces: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray
 
     Returns ``(n_components, label_per_face)``; labels are numbered in order
     of each component's lowest vertex index. A compiled union-find
-    (:func:`mcube.check._face_components_kernel`): 0.02-0.03 s for 848 k
+    (:func:`mcube.mesh.check._face_components_kernel`): 0.02-0.03 s for 848 k
     faces, where the sparse-graph version took 0.12 s.
     """
     from .check import _face_components_kernel

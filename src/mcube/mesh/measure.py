@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..model import Mesh
-from ..topology import extent
+from .topology import extent
 
 
 def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
@@ -70,11 +70,11 @@ def measure(mesh: Mesh, check=None) -> dict:
     """Headline figures for the report; see README "Report keys".
 
     Topology (watertight, manifold, components) comes from ``check`` - a
-    :class:`mcube.check.CheckResult` of this mesh - when given, so the final
+    :class:`mcube.mesh.check.CheckResult` of this mesh - when given, so the final
     mesh is analysed once, not twice; otherwise it is computed here.
     """
     if check is None:
-        from ..check import check_mesh
+        from .check import check_mesh
 
         check = check_mesh(mesh, intersections=False)
     v, f = mesh.vertices, mesh.faces

@@ -23,9 +23,9 @@ import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from ._numba import njit, prange
+from .._numba import njit, prange
 
-from .model import Mesh
+from ..model import Mesh
 from .topology import finite_rows
 
 
@@ -179,7 +179,7 @@ def _check(mesh: Mesh, intersections: bool, locate: bool = False, changed=None, 
                      f"{_plural(topo.misoriented_edges, 'edge')} with inconsistent winding (non-orientable)")
     # Per-face geometry once, about the centroid (patient coordinates sit far
     # from the origin): triple products for volumes, cross products for areas.
-    # Degenerate: same criterion as mcube.topology.degenerate_faces (scale from finite vertices).
+    # Degenerate: same criterion as mcube.mesh.topology.degenerate_faces (scale from finite vertices).
     o = vu.mean(axis=0) if n_used else np.zeros(3)
     vol6, area2, deg = _face_geometry(v, f, finite, o, scale)
     res.degenerate_faces = int(deg.sum())
@@ -311,7 +311,7 @@ def _face_geometry(V, F, finite, o, scale):
 
 
 # --------------------------------------------------------------------------
-# Topology counts (compiled; mcube.topology delegates here)
+# Topology counts (compiled; mcube.mesh.topology delegates here)
 # --------------------------------------------------------------------------
 
 
@@ -334,9 +334,9 @@ class TopologyCounts:
 def topology_counts(faces: np.ndarray, n_vertices: int) -> TopologyCounts:
     """All edge and vertex topology counts of a triangle mesh in one compiled pass.
 
-    Same definitions as :func:`mcube.topology.edge_stats` (boundary: used by
+    Same definitions as :func:`mcube.mesh.topology.edge_stats` (boundary: used by
     one face; non-manifold: by three or more; misoriented: by two in the
-    same direction), :func:`mcube.topology.nonmanifold_vertices` and
+    same direction), :func:`mcube.mesh.topology.nonmanifold_vertices` and
     :func:`duplicate_face_count`, without sorting the 3M half-edges: the
     vertex -> corner incidence (CSR) groups them per lower endpoint, where
     there are ~6. 0.08 s for 848 k faces on two cores (the sort-based
@@ -544,7 +544,7 @@ def _topology_kernel(n_vertices, start, corner, nxt, prv, open_face):
 
 @njit(cache=True, nogil=True)
 def _any_corner_kernel(mask, F):
-    """:func:`mcube.topology.any_corner` in one pass (numpy's three gathers take 4 ms on 850 k faces)."""
+    """:func:`mcube.mesh.topology.any_corner` in one pass (numpy's three gathers take 4 ms on 850 k faces)."""
     out = np.empty(F.shape[0], dtype=np.bool_)
     for t in range(F.shape[0]):
         out[t] = mask[F[t, 0]] or mask[F[t, 1]] or mask[F[t, 2]]
@@ -816,7 +816,7 @@ def winding_numbers(vertices, faces, points, *, shell_of_face=None, probe_shells
     the rest of the mesh around a point on that shell. Rays go in three
     fixed, irrational-ish directions; the median guards against a ray grazing
     an edge and counting a face twice or not at all. ``bvh``: a prebuilt
-    :class:`~mcube.selfintersect.TriangleBVH` of these faces.
+    :class:`~mcube.mesh.selfintersect.TriangleBVH` of these faces.
     """
     from .selfintersect import LEAF, TriangleBVH
 

@@ -21,8 +21,9 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import InputNotFoundError, UsageError
-from .io.atomic import TMP_PREFIX
+from ..errors import InputNotFoundError, UsageError
+from ..io.atomic import TMP_PREFIX
+from ..io.common import BASE_BYTES, WORK_BYTES_PER_VOXEL
 
 log = logging.getLogger("mcube")
 
@@ -30,13 +31,6 @@ log = logging.getLogger("mcube")
 #: (longest first, so ``.nii.gz`` wins over ``.gz``).
 VOLUME_SUFFIXES = (".nii.gz", ".nii", ".nrrd", ".nhdr", ".mha", ".mhd")
 
-#: Working memory of one case per input voxel on top of the voxel itself:
-#: the float32 copy marching cubes makes, its padded twin, boolean masks and
-#: the mesh arrays. Measured peak RSS of a worker on the 512x512x134 CT at
-#: iso 300 with default options (see benchmarks/bench_batch.py).
-WORK_BYTES_PER_VOXEL = 12
-#: Interpreter and libraries of a worker process, independent of the input.
-BASE_BYTES = 300 * 2**20
 
 
 @dataclass
@@ -208,7 +202,7 @@ def discover_cases(root: str | os.PathLike, pattern: str | None = None, *,
     UsageError
         ``root`` is a file.
     """
-    from .io.dicom_scan import scan_dicom
+    from ..io.dicom_scan import scan_dicom
 
     root = Path(root)
     if not root.exists():
@@ -355,7 +349,7 @@ def _header_size(path: Path, suffix: str) -> tuple[int | None, int]:
         if suffix in (".nii", ".nii.gz"):
             import nibabel as nib
 
-            from .io.nifti import quiet_nibabel
+            from ..io.nifti import quiet_nibabel
 
             with quiet_nibabel():  # its header-fix chatter would garble the batch log
                 img = nib.load(str(path))

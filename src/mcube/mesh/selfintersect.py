@@ -23,7 +23,7 @@ What counts as an intersection
 * Vertices at identical positions count as one vertex (welding, as slicers
   do), so an unwelded triangle soup is not reported as touching itself
   everywhere. Two faces that coincide only after welding are therefore
-  duplicates, not intersections: :func:`mcube.check.check_mesh` welds first
+  duplicates, not intersections: :func:`mcube.mesh.check.check_mesh` welds first
   and reports them as duplicated faces.
 
 Precision
@@ -60,7 +60,7 @@ them neighbours sharing one vertex; the BVH build is ~0.2 s of CPU.
 from __future__ import annotations
 
 import numpy as np
-from ._numba import njit, prange
+from .._numba import njit, prange
 
 #: Triangles per BVH leaf.
 LEAF = 4
@@ -1047,7 +1047,7 @@ def star_vertices(vertices: np.ndarray, faces: np.ndarray, incidence=None, only=
     are non-manifold, open and non-finite fans. Folded fans (a decimation's
     fold-over) wind twice or have a clockwise face, and fail.
 
-    ``incidence``: ``(start, nxt, prv)`` of :func:`mcube.check._corner_csr` for
+    ``incidence``: ``(start, nxt, prv)`` of :func:`mcube.mesh.check._corner_csr` for
     these faces, when the caller has it. ``only``: the vertices to examine
     (int array; the rest come out False), e.g. those of the faces an
     incremental check searches from.

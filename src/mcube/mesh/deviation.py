@@ -34,7 +34,7 @@ millimetre triangles), so the search is local: each target triangle is
 binned into every cell of a uniform grid that its bounding box touches (cell
 = the mean longest edge; lists stored per 4x4x4 block, only non-empty blocks
 get storage; O(M) to build, where the kd-ordered BVH of
-:mod:`mcube.selfintersect` took 0.1-0.25 s per side). A query starts from an
+:mod:`mcube.mesh.selfintersect` took 0.1-0.25 s per side). A query starts from an
 attained distance -- the triangle nearest to the previous sample, improved
 by the sample's own cell, scanned nearest box first (and by up to
 :data:`_RINGS` rings of cells when that cell is empty) -- and then visits
@@ -68,7 +68,7 @@ import numpy as np
 from .._numba import njit, prange
 
 from ..model import Mesh
-from ..topology import all_corners, finite_rows
+from .topology import all_corners, finite_rows
 
 #: A query whose search range spans more grid cells than this goes to the BVH.
 _MAX_CELLS = 512
@@ -117,8 +117,8 @@ def surface_deviation(mesh_a: Mesh, mesh_b: Mesh, *, samples_per_mm2: float | No
         Cap on lattice samples per side (vertices come on top); the spacing
         widens to respect it.
     prepared_a, prepared_b : PreparedSurface, optional
-        ``mesh_a`` / ``mesh_b`` prepared ahead (:func:`prepare_in_background`);
-        same result.
+        ``mesh_a`` / ``mesh_b`` prepared ahead (to measure several meshes
+        against one reference); same result.
 
     Returns
     -------
@@ -136,8 +136,8 @@ def surface_deviation(mesh_a: Mesh, mesh_b: Mesh, *, samples_per_mm2: float | No
 class PreparedSurface:
     """One side of a measurement made ready: spatially ordered, per-face figures, nearest-triangle grid.
 
-    Everything here depends on that mesh alone, so the pipeline prepares the
-    reference surface in a thread while decimation runs (:mod:`mcube.warmup`).
+    Everything here depends on that mesh alone, so one reference can be
+    prepared once and measured against several candidates.
     """
 
     def __init__(self, mesh: Mesh, max_samples: int = 500_000):
@@ -155,43 +155,6 @@ class PreparedSurface:
         if max_samples == self.max_samples:
             return self.budget_spacing
         return _spacing_for_budget(self.longest, max_samples)
-
-
-def prepare_in_background(mesh: Mesh):
-    """Start :class:`PreparedSurface` of ``mesh`` in a thread; returns a Future.
-
-    The kernels it runs release the GIL, so this overlaps with the caller's
-    work. ``.result()`` re-raises whatever the preparation raised.
-    """
-    from ..warmup import in_thread
-
-    return in_thread(lambda: PreparedSurface(mesh))
-
-
-def in_background(mesh_a: Mesh, mesh_b: Mesh, prepared_b=None):
-    """:func:`surface_deviation` in a thread, for overlapping it with the caller's own kernels.
-
-    Returns a Future of ``(max_mm, mean_mm, seconds)`` (``seconds``: the
-    measurement's own wall time), or None when numba's threading layer is
-    not known to let two threads launch parallel kernels at once (only
-    ``omp`` and ``tbb`` do; ``workqueue`` does not): the caller then measures
-    in its own thread. ``prepared_b``: a :class:`PreparedSurface` of
-    ``mesh_b`` or a Future of one (:func:`prepare_in_background`).
-    """
-    import time
-
-    from ..warmup import in_thread, parallel_launches_are_threadsafe
-
-    if not parallel_launches_are_threadsafe():
-        return None
-
-    def measure():
-        t0 = time.perf_counter()
-        prepared = prepared_b.result() if hasattr(prepared_b, "result") else prepared_b
-        dmax, dmean = surface_deviation(mesh_a, mesh_b, prepared_b=prepared)
-        return dmax, dmean, time.perf_counter() - t0
-
-    return in_thread(measure)
 
 
 def deviation_details(mesh_a: Mesh, mesh_b: Mesh, *, samples_per_mm2: float | None = None,
@@ -281,7 +244,7 @@ class _Grid:
         d2, ok = _grid_nearest(points, self.v, self.f, self.tri_box, self.origin, self.cell, self.dims,
                                self.blockmap, self.start, self.items, _MAX_CELLS, _CHUNKS)
         if not ok.all():
-            from ..selfintersect import LEAF, TriangleBVH
+            from .selfintersect import LEAF, TriangleBVH
 
             if self._bvh is None:
                 self._bvh = TriangleBVH(self.v, self.f)

@@ -36,10 +36,10 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-from ._numba import njit
+from .._numba import njit
 
-from .errors import EmptyResultError, UsageError
-from .model import Mesh
+from ..errors import EmptyResultError, UsageError
+from ..model import Mesh
 
 #: Viewer's right and up directions (unit LPS vectors); toward the viewer is right x up.
 VIEWS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
@@ -120,7 +120,7 @@ def _check_views(views: Sequence[str]) -> list[str]:
 
 
 def _colors(meshes: list[Mesh]) -> list[tuple[int, int, int]]:
-    from .labels import default_color
+    from ..labels import default_color
 
     out = []
     for i, m in enumerate(meshes):
@@ -134,7 +134,7 @@ def _colors(meshes: list[Mesh]) -> list[tuple[int, int, int]]:
 def _vertex_normals(m: Mesh) -> np.ndarray:
     if m.normals is not None and len(m.normals) == m.n_vertices:
         return np.asarray(m.normals, dtype=np.float64)
-    from .stages.normals import mesh_normals
+    from ..mesh.normals import mesh_normals
 
     return mesh_normals(m)
 
@@ -516,7 +516,7 @@ def render_preview(meshes, path: str | os.PathLike, *, size: tuple[int, int] = (
     -------
     Path
     """
-    from .io.atomic import atomic_write_bytes
+    from ..io.atomic import atomic_write_bytes
 
     image, _ = render_image(meshes, size=size, views=views)
     buf = io.BytesIO()
@@ -538,9 +538,9 @@ def report_meshes(report: dict | str | os.PathLike) -> list[Mesh]:
         Output paths are relative to the report's folder. Every mcube mesh
         format records its patient space, so RAS outputs are drawn in LPS.
     """
-    from .errors import InputFormatError, InputNotFoundError
-    from .io.mesh_read import read_mesh
-    from .labels import default_color
+    from ..errors import InputFormatError, InputNotFoundError
+    from ..io.mesh_read import read_mesh
+    from ..labels import default_color
 
     if not isinstance(report, dict):
         rp = Path(report)
@@ -589,7 +589,7 @@ def render_report_meshes(report: dict | str | os.PathLike, path: str | os.PathLi
     OutputError
         ``path`` exists and ``overwrite`` is False, or cannot be written.
     """
-    from .io.atomic import check_writable
+    from ..io.atomic import check_writable
 
     path = Path(path)
     if path.suffix.lower() != ".png":

@@ -1,7 +1,7 @@
 """`mcube batch`: every case under a folder, in parallel, with a manifest.
 
 One case (a DICOM image series or a NIfTI/NRRD/MHA file, see
-:mod:`mcube.batch_discover`) is one :func:`mcube.job.run_extract` call in a
+:mod:`mcube.batch.discover`) is one :func:`mcube.job.run_extract` call in a
 worker process: locally in a :class:`~concurrent.futures.ProcessPoolExecutor`
 (forkserver, one case per worker process so its memory goes back to the
 system), or on a Dask cluster (``--scheduler``). Outputs go to
@@ -33,8 +33,8 @@ from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from .batch_discover import Case, Discovery, discover_cases
-from .errors import (
+from .discover import Case, Discovery, discover_cases
+from ..errors import (
     InputNotFoundError,
     Interrupted,
     McubeError,
@@ -42,8 +42,8 @@ from .errors import (
     ResourceError,
     UsageError,
 )
-from .io.atomic import TMP_PREFIX, atomic_write_text
-from .options import ExtractOptions
+from ..io.atomic import TMP_PREFIX, atomic_write_text
+from ..options import ExtractOptions
 
 log = logging.getLogger("mcube")
 
@@ -65,8 +65,8 @@ INTERRUPTED = "interrupted before it finished; rerun with --resume"
 #: so forking from the server stays safe. Missing modules are skipped.
 _PRELOAD = ["numpy", "scipy.ndimage", "scipy.sparse.csgraph", "skimage.measure", "nibabel", "pydicom", "numba",
             "mcube.job", "mcube.pipeline", "mcube.io.load", "mcube.io.dicom", "mcube.io.nifti", "mcube.io.itk",
-            "mcube.io.mesh_write", "mcube.stages.extract", "mcube.stages.measure", "mcube.stages.mc_engine",
-            "mcube.stages.deviation", "mcube.check", "mcube.selfintersect", "mcube.batch"]
+            "mcube.io.mesh_write", "mcube.stages.extract", "mcube.mesh.measure", "mcube.stages.mc_engine",
+            "mcube.mesh.deviation", "mcube.mesh.check", "mcube.mesh.selfintersect", "mcube.batch.run"]
 
 #: Cases one worker process runs before it is replaced. The first case in a
 #: process pays ~1 s of one-off costs (numba loading its cached kernels, lazy
@@ -96,7 +96,7 @@ def run_case(task: dict) -> dict:
     dict
         A manifest row (see :data:`MANIFEST_FIELDS`) plus ``warnings``.
     """
-    from .job import run_extract
+    from ..job import run_extract
 
     t0 = time.perf_counter()
     row = _empty_row(task["case"], task["rel_input"])
@@ -119,7 +119,7 @@ def _run_case(task: dict, run_extract) -> dict:
         except MemoryError:
             row.update(status="failed", error="out of memory; run it alone with --workers 1 or on a larger machine")
         except Exception as exc:  # noqa: BLE001 - a bug in one case must not stop the batch
-            from .errors import bug_summary  # its message could quote header values: not into the manifest
+            from ..errors import bug_summary  # its message could quote header values: not into the manifest
 
             row.update(status="failed", error=_short(f"internal error: {bug_summary(exc)}", task))
     row["warnings"] = [_short(w, task) for w in captured]
@@ -138,7 +138,7 @@ def _case_options(task: dict) -> ExtractOptions:
     elif task["fmt_case"] == "dicom":
         label_map = False  # an image series holds intensities
     else:
-        from .io.load import load_volume
+        from ..io.load import load_volume
 
         vol = load_volume(task["input"], frame=0 if opts.frame == "all" else opts.frame)
         label_map = all(v.kind in ("labels", "mask") for v in (vol if isinstance(vol, list) else [vol]))
@@ -208,20 +208,11 @@ def _worker_init(threads: int) -> None:
         # A batch killed outright (SIGKILL, OOM killer) cannot stop its
         # workers; they leave on their own instead of lingering idle forever.
         threading.Thread(target=_exit_with_parent, args=(parent.sentinel,), daemon=True).start()
-    for var in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[var] = str(threads)
-    # numba was imported by the forkserver with the machine's thread count and
-    # re-reads the environment only when it next compiles: a worker that had
-    # already started its threads then failed with "Cannot set
-    # NUMBA_NUM_THREADS to a different value once the threads have been
-    # launched" on its first new kernel specialisation. Re-read it now, before
-    # any thread exists.
-    try:
-        from numba.core import config as numba_config
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = str(threads)  # this process's entry point: BLAS pools read these at their start
+    from ..native import set_threads
 
-        numba_config.reload_config()
-    except Exception:  # noqa: BLE001 - numba absent or internals moved
-        pass
+    set_threads(threads)
 
 
 def _exit_with_parent(sentinel) -> None:
@@ -331,7 +322,7 @@ def _csv(fields: list[str], rows: list[dict]) -> str:
 
 
 def _version() -> str:
-    from . import __version__
+    from .. import __version__
 
     return __version__
 
@@ -341,7 +332,7 @@ def _version() -> str:
 # ---------------------------------------------------------------------------
 def report_path(case: Case, outdir: Path) -> Path:
     """Where ``run_extract`` writes the report of ``case`` (``<stem>.json`` in its folder)."""
-    from .pipeline import input_stem
+    from ..pipeline import input_stem
 
     return outdir / case.case_id / f"{input_stem(case.input)}.json"
 
@@ -544,7 +535,7 @@ def run_batch(root: str | os.PathLike, outdir: str | os.PathLike, opts: ExtractO
     Parameters
     ----------
     root : path
-        Folder of cases (see :func:`mcube.batch_discover.discover_cases`).
+        Folder of cases (see :func:`mcube.batch.discover.discover_cases`).
     outdir : path
         Output folder: ``<case>/<stem>.<fmt>`` + report per case, manifests at the top.
     opts : ExtractOptions, optional
@@ -573,7 +564,7 @@ def run_batch(root: str | os.PathLike, outdir: str | os.PathLike, opts: ExtractO
         Bytes of memory to plan with (default: ``psutil`` available memory).
     html : bool
         Also write ``OUTDIR/report.html`` with a preview per case
-        (:func:`mcube.htmlreport.write_html_report`).
+        (:func:`mcube.render.html.write_html_report`).
 
     Returns
     -------
@@ -591,7 +582,7 @@ def run_batch(root: str | os.PathLike, outdir: str | os.PathLike, opts: ExtractO
     Interrupted
         Ctrl-C or SIGTERM; the manifest marks unfinished cases ``interrupted``.
     """
-    from .pipeline import MESH_EXTS
+    from ..pipeline import MESH_EXTS
 
     opts = opts or ExtractOptions()
     fmt = "." + fmt.lower().lstrip(".")
@@ -695,7 +686,7 @@ def run_batch(root: str | os.PathLike, outdir: str | os.PathLike, opts: ExtractO
         for thing in owned:
             thing.close()
     if html:  # issue 8: the HTML report (htmlreport.py owns it)
-        from .htmlreport import write_html_report
+        from ..render.html import write_html_report
 
         write_html_report(out, list(manifest.rows.values()))
     return BatchResult(out, list(manifest.rows.values()), found)
@@ -726,7 +717,7 @@ def _task(case: Case, root: Path, out: Path, opts: ExtractOptions, fmt: str, ove
 
 
 def _plan(out: Path, found: Discovery, done: dict, opts: ExtractOptions, fmt: str, resume: bool) -> BatchResult:
-    from .pipeline import input_stem
+    from ..pipeline import input_stem
 
     multi = opts.labels is not None or opts.frame == "all"
     rows, planned, memory = [], {}, {}
@@ -901,9 +892,10 @@ def _died_row(task: dict) -> dict:
 
 def _stop_workers(executors: list) -> None:
     """Interrupted: SIGTERM every worker, wait for them (SIGKILL after 10 s)."""
-    procs = []
+    import multiprocessing
+
+    procs = multiprocessing.active_children()
     for ex in executors:
-        procs += list((getattr(ex, "_processes", None) or {}).values())
         ex.shutdown(wait=False, cancel_futures=True)
     for proc in procs:
         try:
