@@ -476,13 +476,14 @@ def test_memory_check_on_dicom_and_nrrd_in_process(tmp_path, monkeypatch):
     """The same check in the DICOM and ITK readers, with psutil's answer replaced."""
     import SimpleITK as sitk
 
+    import mcube.io.common as common
     import mcube.io.load as load
     from mcube.errors import ResourceError
 
     fac.write_series(tmp_path / "ct", ball_hu(), AXIAL)
     sitk.WriteImage(sitk.GetImageFromArray(np.zeros((16, 20, 24), np.int16)), str(tmp_path / "v.nrrd"))
     assert load.load_volume(tmp_path / "ct").shape == (24, 20, 16)  # fits as it is
-    monkeypatch.setattr(load, "available_memory", lambda: 2**20)  # 1 MiB left
+    monkeypatch.setattr(common, "available_memory", lambda: 2**20)  # 1 MiB left
     for path in (tmp_path / "ct", tmp_path / "v.nrrd"):
         with pytest.raises(ResourceError, match=r"\(24x20x16 voxels\) needs ~0\.3 GiB of memory, 0\.0 GiB available"):
             load.load_volume(path)

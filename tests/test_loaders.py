@@ -492,9 +492,9 @@ def test_infer_kind_cases():
 
 
 def test_infer_kind_is_blockwise(monkeypatch):
-    import mcube.io.load as load
+    import mcube.io.common as common
 
-    monkeypatch.setattr(load, "_BLOCK", 1000)  # many blocks on a small array
+    monkeypatch.setattr(common, "_BLOCK", 1000)  # many blocks on a small array
     assert infer_kind(_blocks_label_map(np.uint16)) == "labels"
     assert infer_kind(np.asfortranarray(_blocks_label_map(np.uint8))) == "labels"
 
@@ -560,8 +560,9 @@ def test_dispatch_dicom_routes(tmp_path, monkeypatch):
     assert vol.meta["source"] == "dicom" and vol.meta["warnings"] == []
     load_volume(dcm(tmp_path / "seg.dcm", "SEG"))
     assert calls[-1][0] == "dicomseg"
-    load_volume(dcm(tmp_path / "1.2.826.0.1.3680043.8.498.1", "RTSTRUCT"), reference="CT_FOLDER")  # UID-named
-    assert calls[-1][0] == "rtstruct" and calls[-1][2] == {"reference": "CT_FOLDER"}
+    ref = Volume(np.zeros((2, 2, 2)), np.eye(4))
+    load_volume(dcm(tmp_path / "1.2.826.0.1.3680043.8.498.1", "RTSTRUCT"), reference=ref)  # UID-named
+    assert calls[-1][0] == "rtstruct" and calls[-1][1][1] is ref
     load_volume(dcm(tmp_path / "IM0001", "CT"))
     assert calls[-1][0] == "dicom"
     with pytest.raises(UsageError, match="--series"):

@@ -210,10 +210,19 @@ def _uids(values) -> set[str]:
 
 def choose_reference_series(rtstruct_path: str | Path, scan, folder: Path) -> str:
     """SeriesInstanceUID of the image series (of a :func:`~mcube.io.dicom_scan.scan_dicom` result)
-    that the RTSTRUCT at ``rtstruct_path`` was drawn on."""
+    that the RTSTRUCT at ``rtstruct_path`` was drawn on.
+
+    The series' headers are checked against the contours' references here,
+    before any pixel is decoded, so a wrong reference fails fast.
+    """
     ds, _ = _read(rtstruct_path)
-    refs = {u for r in _roi_table(ds) for c in r["contours"] for u in _contour_refs(c)}
-    return _choose_series(scan, ds, refs, Path(folder))
+    rois = _roi_table(ds)
+    refs = {u for r in rois for c in r["contours"] for u in _contour_refs(c)}
+    uid = _choose_series(scan, ds, refs, Path(folder))
+    chosen = next(s for s in scan.series if s.series_uid == uid)
+    _check_match(ds, rois, _uids(h.sop_instance_uid for h in chosen.headers),
+                 str(chosen.frame_of_reference_uid or ""), refs, [])
+    return uid
 
 
 def _choose_series(scan, ds, refs: set[str], path: Path) -> str:
