@@ -8,17 +8,9 @@ import numpy as np
 import pytest
 
 from mcube.errors import EmptyResultError, InputFormatError, InputNotFoundError, UsageError
-from mcube.labels import (
-    LabelTable,
-    builtin_table,
-    combine_masks,
-    crop_to_mask,
-    default_color,
-    load_label_table,
-    present_labels,
-    resolve_labels,
-    safe_filename,
-)
+from mcube.io.common import combine_masks, crop_to_mask, present_labels
+from mcube.io.label_table import LabelTable, builtin_table, default_color, load_label_table
+from mcube.labels import resolve_labels, safe_filename
 from mcube.model import Volume
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"

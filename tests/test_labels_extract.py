@@ -261,7 +261,7 @@ def _ts_volume() -> Volume:
 
 def _ts_id(name: str) -> int:
     """Class id of a TotalSegmentator structure, from mcube's built-in v2 table."""
-    from mcube.labels import builtin_table
+    from mcube.io.label_table import builtin_table
 
     i = builtin_table("totalsegmentator").id_for(name)
     assert i is not None, name

@@ -6,12 +6,13 @@ Errors: every :class:`mcube.errors.McubeError` becomes one line on stderr,
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
 import sys
 from pathlib import Path
-from typing import List, Optional
+from typing import Annotated, List, Optional
 
 import typer
 
@@ -24,18 +25,43 @@ app = typer.Typer(
     context_settings={"help_option_names": ["-h", "--help"]},
 )
 
-_state = {"debug": False}
+_state = {"debug": False, "quiet": False}
+
+
+def _version(value: bool) -> None:
+    if value:
+        from . import __version__
+
+        typer.echo(f"mcube {__version__}")
+        raise typer.Exit()
 
 
 @app.callback()
 def _root(
-    debug: bool = typer.Option(False, "--debug", help="Show tracebacks for errors."),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="Only errors on stderr."),
+    debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks for errors.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print only errors (and what --json asks for).")] = False,
+    version: Annotated[Optional[bool], typer.Option(
+        "--version", callback=_version, is_eager=True, help="Print mcube's version and exit.")] = None,
 ) -> None:
-    _state["debug"] = debug
+    _state["debug"], _state["quiet"] = debug, quiet
     logging.basicConfig(format="mcube: %(levelname)s: %(message)s", level=logging.ERROR if quiet else logging.WARNING,
                         stream=sys.stderr, force=True)
     logging.getLogger("mcube").setLevel(logging.DEBUG if debug else (logging.ERROR if quiet else logging.INFO))
+
+
+@contextlib.contextmanager
+def _progress():
+    """Show what a long job is doing on stderr, when stderr is a terminal and not -q (rich)."""
+    if _state["quiet"] or not sys.stderr.isatty():
+        yield
+        return
+    from rich.console import Console
+
+    from .progress import listening
+
+    with Console(stderr=True).status("starting", spinner="dots") as status:
+        with listening(lambda text: status.update(text)):
+            yield
 
 
 def _floats3(text: Optional[str], what: str):
@@ -63,46 +89,58 @@ def _frame(text: Optional[str]):
         raise UsageError(f"--frame takes a frame number or 'all', got {text!r}") from None
 
 
-@app.command()
-def extract(
-    input: Path = typer.Argument(..., help="NIfTI/NRRD/MHA/.npy file, DICOM folder or file, DICOM SEG, RTSTRUCT."),
-    output: Optional[str] = typer.Option(None, "--output", "-o", help="Mesh file (.stl .ply .obj .3mf .glb) or folder/."),
-    iso: Optional[float] = typer.Option(None, "--iso", help="Isovalue (HU for CT). Default 0.5 for masks, 0 for distance fields."),
-    inside: Optional[str] = typer.Option(None, "--inside", help="above|below: which side of iso is the object."),
-    label: Optional[int] = typer.Option(None, "--label", help="One label of a label map (one mesh)."),
-    labels: Optional[str] = typer.Option(None, "--labels", help="all | 1,5,7 | liver,spleen: one mesh per label."),
-    label_table: Optional[Path] = typer.Option(None, "--label-table", help="Label names/colours (TOML, JSON, CSV, ITK-SNAP, Slicer .ctbl)."),
-    kind: Optional[str] = typer.Option(None, "--kind", help="Override value kind: intensity|labels|mask|probability|distance."),
-    preset: Optional[str] = typer.Option(None, "--preset", help="A preset from configs/ (see `mcube presets`)."),
-    config: Optional[Path] = typer.Option(None, "--config", help="TOML file with option values."),
-    frame: Optional[str] = typer.Option(None, "--frame", help="4-D images: frame number or 'all'."),
-    series: Optional[str] = typer.Option(None, "--series", help="DICOM SeriesInstanceUID to use (see `mcube info`)."),
-    spacing: Optional[str] = typer.Option(None, "--spacing", help=".npy input: voxel spacing in mm, e.g. 1,1,2.5."),
-    origin: Optional[str] = typer.Option(None, "--origin", help=".npy input: LPS origin of voxel 0 in mm."),
-    reference: Optional[Path] = typer.Option(None, "--reference", help="RTSTRUCT: the referenced CT folder."),
-    keep_largest: Optional[bool] = typer.Option(None, "--keep-largest/--keep-all", help="Keep only the largest component."),
-    min_volume: Optional[float] = typer.Option(None, "--min-volume", help="Drop components smaller than this (mm³)."),
-    smooth: Optional[int] = typer.Option(None, "--smooth", help="Taubin iterations (0 = off). Default 15; 0 for label maps (masks are Gaussian-smoothed)."),
-    pass_band: Optional[float] = typer.Option(None, "--pass-band", help="Taubin pass-band k_pb (default 0.1)."),
-    decimate: Optional[float] = typer.Option(None, "--decimate", help="Fraction of faces removed, 0-1 (0 = off). Default 0.5."),
-    target_faces: Optional[int] = typer.Option(None, "--target-faces", help="Decimate to about this many faces."),
-    max_error: Optional[float] = typer.Option(None, "--max-error", help="Stop decimation at this deviation (mm)."),
-    raw: Optional[bool] = typer.Option(None, "--raw", help="Plain marching cubes: no cleanup, smoothing or decimation."),
-    fill_holes: Optional[bool] = typer.Option(None, "--fill-holes", help="Fill internal cavities before extraction."),
-    hollow: Optional[float] = typer.Option(None, "--hollow", help="Hollow to this wall thickness (mm)."),
-    mask_smooth: Optional[float] = typer.Option(None, "--mask-smooth", help="Label maps: Gaussian sigma (mm) on each mask."),
-    space: Optional[str] = typer.Option(None, "--space", help="lps (default) or ras."),
-    center: Optional[bool] = typer.Option(None, "--center", help="Move the mesh to the print-bed origin."),
-    strict: Optional[bool] = typer.Option(None, "--strict/--no-strict", help="Fail (write nothing) unless print-ready."),
-    normals: Optional[str] = typer.Option(None, "--normals", help="mesh|gradient|none (PLY/OBJ vertex normals)."),
-    engine: Optional[str] = typer.Option(None, "--engine", help="skimage|fast marching cubes."),
-    report: Optional[Path] = typer.Option(None, "--report", help="Report path (default: beside the mesh, .json)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing outputs."),
-    fmt: str = typer.Option("stl", "--format", help="Mesh format when -o is a folder: stl|ply|obj|3mf|glb."),
-    preview: Optional[Path] = typer.Option(None, "--preview", help="Also render a PNG preview."),
-    json_out: bool = typer.Option(False, "--json", help="Print the report as JSON on stdout."),
-) -> None:
-    """Extract a surface mesh and a measurement report."""
+# ------------------------------------------------------------ extract options ---
+# The extract options, defined once and shared by `extract` and `batch`
+# (Typer reads each parameter's Annotated metadata). ``None`` means "not
+# given": the preset, the config file and then ExtractOptions' defaults
+# decide, in that order (mcube.options).
+Iso = Annotated[Optional[float], typer.Option(
+    "--iso", help="Isovalue in data units (HU for CT). Default: 0.5 masks/labels/probabilities, 0 distance fields; "
+    "required for intensity images.")]
+Inside = Annotated[Optional[str], typer.Option(
+    "--inside", help="above|below: which side of the iso is the object. Default: below for distance fields, else above.")]
+Label = Annotated[Optional[int], typer.Option("--label", help="One label of a label map: one mesh.")]
+Labels = Annotated[Optional[str], typer.Option(
+    "--labels", help="Label maps: all | 1,5,7 | liver,spleen: one mesh per label.")]
+LabelTable = Annotated[Optional[str], typer.Option(
+    "--label-table", help="Names and colours: a file (TOML, JSON, CSV/TSV, ITK-SNAP, Slicer .ctbl, FreeSurfer LUT) "
+    "or 'totalsegmentator'. Default: the names the input carries, else a table beside it, else label_<id>.")]
+Kind = Annotated[Optional[str], typer.Option(
+    "--kind", help="What the values mean: intensity|labels|mask|probability|distance. Default: inferred.")]
+Preset = Annotated[Optional[str], typer.Option("--preset", help="Option values from configs/NAME.toml (see `mcube presets`).")]
+Config = Annotated[Optional[Path], typer.Option("--config", help="Option values from a TOML file; flags override.")]
+Frame = Annotated[Optional[str], typer.Option("--frame", help="4-D images: a frame number, or 'all' (one mesh each).")]
+KeepLargest = Annotated[Optional[bool], typer.Option(
+    "--keep-largest/--keep-all", help="Keep only the largest part / keep every part. Default: keep all.")]
+MinVolume = Annotated[Optional[float], typer.Option("--min-volume", help="Drop parts smaller than this (mm³). Default 0.")]
+Smooth = Annotated[Optional[int], typer.Option(
+    "--smooth", help="Taubin iterations, one lambda and one mu pass each (0 = off). Default 15; 0 for label maps.")]
+PassBand = Annotated[Optional[float], typer.Option("--pass-band", help="Taubin pass-band k_pb. Default 0.1.")]
+Decimate = Annotated[Optional[float], typer.Option(
+    "--decimate", help="Fraction of faces removed, 0-1 (0 = off). Default 0.5.")]
+TargetFaces = Annotated[Optional[int], typer.Option("--target-faces", help="Decimate to about this many faces instead.")]
+MaxError = Annotated[Optional[float], typer.Option(
+    "--max-error", help="Largest decimation whose two-sided deviation from its input stays within MM. Default off.")]
+Raw = Annotated[Optional[bool], typer.Option("--raw", help="Plain marching cubes: no cleanup, smoothing or decimation.")]
+FillHoles = Annotated[Optional[bool], typer.Option("--fill-holes", help="Fill internal cavities before extraction.")]
+Hollow = Annotated[Optional[float], typer.Option("--hollow", help="Hollow to this wall thickness (mm). Default off.")]
+MaskSmooth = Annotated[Optional[float], typer.Option(
+    "--mask-smooth", help="Label maps: Gaussian sigma (mm) on each mask. Default one voxel.")]
+Space = Annotated[Optional[str], typer.Option("--space", help="lps|ras: coordinates of the written mesh. Default lps.")]
+Center = Annotated[Optional[bool], typer.Option(
+    "--center", help="Move the mesh to the print-bed origin (centre x/y, base at z = 0).")]
+Strict = Annotated[Optional[bool], typer.Option(
+    "--strict/--no-strict", help="Write nothing unless print-ready. Default off (on in --preset print).")]
+Normals = Annotated[Optional[str], typer.Option(
+    "--normals", help="mesh|gradient|none: vertex normals of PLY/OBJ/GLB outputs. Default mesh.")]
+Engine = Annotated[Optional[str], typer.Option(
+    "--engine", help="fast|skimage: mcube's marching cubes or scikit-image's Lewiner. Default fast.")]
+Format = Annotated[str, typer.Option("--format", help="Mesh format when -o is a folder: stl|ply|obj|3mf|glb.")]
+Overwrite = Annotated[bool, typer.Option("--overwrite", help="Replace existing outputs.")]
+
+
+def _options(preset, config, **values):
+    """ExtractOptions from a preset, a config file and the flags given (later layers win)."""
     from .options import ExtractOptions
     from .presets import load_config_file, load_preset
 
@@ -111,28 +149,61 @@ def extract(
         layers.append(load_preset(preset))
     if config:
         layers.append(load_config_file(config))
-    layers.append(dict(
-        iso=iso, inside=inside, label=label, labels=labels, label_table=str(label_table) if label_table else None,
-        kind=kind, frame=_frame(frame), series=series, spacing=_floats3(spacing, "--spacing"),
-        origin=_floats3(origin, "--origin"), reference=str(reference) if reference else None,
-        keep_largest=keep_largest, min_volume_mm3=min_volume, smooth=smooth, pass_band=pass_band,
-        decimate=decimate, target_faces=target_faces, max_error_mm=max_error, raw=raw, fill_holes=fill_holes,
-        hollow_mm=hollow, mask_smooth_mm=mask_smooth, space=space, center=center, strict=strict,
-        normals=normals, engine=engine,
-    ))
-    opts = ExtractOptions.merged(*layers)
+    values["frame"] = _frame(values.get("frame"))
+    for key, what in (("spacing", "--spacing"), ("origin", "--origin")):
+        if key in values:
+            values[key] = _floats3(values[key], what)
+    for key in ("reference", "label_table"):
+        if values.get(key) is not None:
+            values[key] = str(values[key])
+    renamed = {"min_volume": "min_volume_mm3", "max_error": "max_error_mm", "hollow": "hollow_mm",
+               "mask_smooth": "mask_smooth_mm"}
+    layers.append({renamed.get(k, k): v for k, v in values.items()})
+    return ExtractOptions.merged(*layers)
+
+
+@app.command()
+def extract(
+    input: Annotated[Path, typer.Argument(help="NIfTI/NRRD/MHA/.npy file, DICOM folder or file, DICOM SEG, RTSTRUCT.")],
+    output: Annotated[Optional[str], typer.Option(
+        "--output", "-o", help="Mesh file (.stl .ply .obj .3mf .glb) or folder (ends with /). Default: the current folder.")] = None,
+    iso: Iso = None, inside: Inside = None, label: Label = None, labels: Labels = None, label_table: LabelTable = None,
+    kind: Kind = None, preset: Preset = None, config: Config = None, frame: Frame = None,
+    series: Annotated[Optional[str], typer.Option(
+        "--series", help="DICOM SeriesInstanceUID when a folder holds several. Default: the one with most slices.")] = None,
+    spacing: Annotated[Optional[str], typer.Option("--spacing", help=".npy input: voxel spacing in mm, e.g. 1,1,2.5.")] = None,
+    origin: Annotated[Optional[str], typer.Option("--origin", help=".npy input: LPS position of voxel 0 in mm.")] = None,
+    reference: Annotated[Optional[Path], typer.Option("--reference", help="RTSTRUCT: the image series it was drawn on.")] = None,
+    keep_largest: KeepLargest = None, min_volume: MinVolume = None, smooth: Smooth = None, pass_band: PassBand = None,
+    decimate: Decimate = None, target_faces: TargetFaces = None, max_error: MaxError = None, raw: Raw = None,
+    fill_holes: FillHoles = None, hollow: Hollow = None, mask_smooth: MaskSmooth = None, space: Space = None,
+    center: Center = None, strict: Strict = None, normals: Normals = None, engine: Engine = None,
+    report: Annotated[Optional[Path], typer.Option("--report", help="Report path. Default: beside the mesh, .json.")] = None,
+    overwrite: Overwrite = False,
+    fmt: Format = "stl",
+    preview: Annotated[Optional[Path], typer.Option("--preview", help="Also render a PNG preview of the meshes here.")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the report as JSON on stdout (also with -q).")] = False,
+) -> None:
+    """Extract surface meshes and a measurement report."""
+    opts = _options(preset, config, iso=iso, inside=inside, label=label, labels=labels, label_table=label_table,
+                    kind=kind, frame=frame, series=series, spacing=spacing, origin=origin, reference=reference,
+                    keep_largest=keep_largest, min_volume=min_volume, smooth=smooth, pass_band=pass_band,
+                    decimate=decimate, target_faces=target_faces, max_error=max_error, raw=raw,
+                    fill_holes=fill_holes, hollow=hollow, mask_smooth=mask_smooth, space=space, center=center,
+                    strict=strict, normals=normals, engine=engine)
     from .job import run_extract
 
-    rep = run_extract(input, output, opts, report=report, overwrite=overwrite, fmt="." + fmt.lower().lstrip("."))
-    if preview is not None:
-        from .render.preview import render_report_meshes
+    with _progress():
+        rep = run_extract(input, output, opts, report=report, overwrite=overwrite, fmt="." + fmt.lower().lstrip("."))
+        if preview is not None:
+            from .render.preview import render_report_meshes
 
-        render_report_meshes(rep, preview, overwrite=overwrite)
+            rep["preview"] = str(render_report_meshes(rep, preview, overwrite=overwrite))
     if json_out:
         import json
 
         typer.echo(json.dumps(rep, indent=2, default=str))
-    else:
+    elif not _state["quiet"]:
         from .summary import summarize
 
         typer.echo(summarize(rep))
@@ -140,14 +211,18 @@ def extract(
 
 @app.command()
 def info(
-    input: Path = typer.Argument(..., help="Volume file or DICOM folder."),
-    show_phi: bool = typer.Option(False, "--show-phi", help="Also show patient identifiers (names, IDs, dates)."),
-    json_out: bool = typer.Option(False, "--json", help="JSON output."),
+    input: Annotated[Path, typer.Argument(help="Volume file, DICOM folder or file, SEG, RTSTRUCT.")],
+    reference: Annotated[Optional[Path], typer.Option(
+        "--reference", help="RTSTRUCT: the image series it was drawn on (for voxel counts).")] = None,
+    series: Annotated[Optional[str], typer.Option(
+        "--series", help="DICOM folder: the series to describe. Default: the one with most slices.")] = None,
+    show_phi: Annotated[bool, typer.Option("--show-phi", help="Also show patient identifiers (names, IDs, dates).")] = False,
+    json_out: Annotated[bool, typer.Option("--json", help="JSON output.")] = False,
 ) -> None:
-    """Geometry, value range and DICOM series found, without identifiers."""
+    """Geometry, values, DICOM series, labels, segments and ROIs of an input; no identifiers."""
     from .info import describe
 
-    d = describe(input, show_phi=show_phi)
+    d = describe(input, show_phi=show_phi, reference=reference, series_uid=series)
     if json_out:
         import json
 
@@ -181,72 +256,49 @@ def check(
 
 
 # ----------------------------------------------------------------- batch ---
-# `mcube batch` (issue 5). The work is in mcube.batch.run; this block only parses.
 @app.command()
 def batch(
-    root: Path = typer.Argument(..., help="Folder of cases: DICOM series (any nesting) and NIfTI/NRRD/MHA files."),
-    output: Path = typer.Option(..., "--output", "-o", help="Output folder: OUTDIR/<case>/<stem>.stl + report, manifests."),
-    pattern: Optional[str] = typer.Option(None, "--pattern", help="Glob relative to ROOT that narrows the cases, e.g. '*/seg.nii.gz'."),
-    workers: Optional[int] = typer.Option(None, "--workers", "-j", help="Cases in parallel (default: CPU count)."),
-    resume: bool = typer.Option(False, "--resume", help="Skip cases already complete in OUTDIR; redo the rest."),
-    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler tcp://HOST:PORT (shared filesystem), or 'local'."),
-    dry_run: bool = typer.Option(False, "--dry-run", help="List cases and planned outputs; write nothing."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Redo every case, replacing outputs."),
-    iso: Optional[float] = typer.Option(None, "--iso", help="Isovalue for intensity inputs (HU for CT)."),
-    inside: Optional[str] = typer.Option(None, "--inside", help="above|below: which side of iso is the object."),
-    label: Optional[int] = typer.Option(None, "--label", help="Label maps: one label (other inputs use --iso)."),
-    labels: Optional[str] = typer.Option(None, "--labels", help="Label maps: all | 1,5,7 | names, one mesh per label (other inputs use --iso)."),
-    label_table: Optional[Path] = typer.Option(None, "--label-table", help="Label names/colours file."),
-    kind: Optional[str] = typer.Option(None, "--kind", help="Override value kind of every input."),
-    preset: Optional[str] = typer.Option(None, "--preset", help="A preset from configs/ (see `mcube presets`)."),
-    config: Optional[Path] = typer.Option(None, "--config", help="TOML file with option values."),
-    frame: Optional[str] = typer.Option(None, "--frame", help="4-D images: frame number or 'all'."),
-    keep_largest: Optional[bool] = typer.Option(None, "--keep-largest/--keep-all", help="Keep only the largest component."),
-    min_volume: Optional[float] = typer.Option(None, "--min-volume", help="Drop components smaller than this (mm³)."),
-    smooth: Optional[int] = typer.Option(None, "--smooth", help="Taubin iterations (0 = off). Default 15; 0 for label maps (masks are Gaussian-smoothed)."),
-    pass_band: Optional[float] = typer.Option(None, "--pass-band", help="Taubin pass-band k_pb (default 0.1)."),
-    decimate: Optional[float] = typer.Option(None, "--decimate", help="Fraction of faces removed, 0-1 (0 = off). Default 0.5."),
-    target_faces: Optional[int] = typer.Option(None, "--target-faces", help="Decimate to about this many faces."),
-    max_error: Optional[float] = typer.Option(None, "--max-error", help="Stop decimation at this deviation (mm)."),
-    raw: Optional[bool] = typer.Option(None, "--raw", help="Plain marching cubes: no cleanup, smoothing or decimation."),
-    fill_holes: Optional[bool] = typer.Option(None, "--fill-holes", help="Fill internal cavities before extraction."),
-    hollow: Optional[float] = typer.Option(None, "--hollow", help="Hollow to this wall thickness (mm)."),
-    mask_smooth: Optional[float] = typer.Option(None, "--mask-smooth", help="Label maps: Gaussian sigma (mm) on each mask."),
-    space: Optional[str] = typer.Option(None, "--space", help="lps (default) or ras."),
-    center: Optional[bool] = typer.Option(None, "--center", help="Move each mesh to the print-bed origin."),
-    strict: Optional[bool] = typer.Option(None, "--strict/--no-strict", help="Fail a case (write nothing) unless print-ready."),
-    normals: Optional[str] = typer.Option(None, "--normals", help="mesh|gradient|none (PLY/OBJ vertex normals)."),
-    engine: Optional[str] = typer.Option(None, "--engine", help="skimage|fast marching cubes."),
-    fmt: str = typer.Option("stl", "--format", help="Mesh format: stl|ply|obj|3mf|glb."),
-    html: bool = typer.Option(False, "--html", help="Also write OUTDIR/report.html with a preview per case."),
+    root: Annotated[Path, typer.Argument(help="Folder of cases: DICOM series (any nesting) and NIfTI/NRRD/MHA files.")],
+    output: Annotated[Path, typer.Option(
+        "--output", "-o", help="Output folder: OUTDIR/<case>/<stem>.<format> + report, and the manifests.")],
+    pattern: Annotated[Optional[str], typer.Option(
+        "--pattern", help="Glob relative to ROOT that narrows the cases, e.g. '*/seg.nii.gz'. Default: every case.")] = None,
+    workers: Annotated[Optional[int], typer.Option(
+        "--workers", "-j", help="Cases in parallel. Default: the usable CPU cores.")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Keep cases already complete in OUTDIR; redo the rest.")] = False,
+    scheduler: Annotated[Optional[str], typer.Option(
+        "--scheduler", help="Dask scheduler tcp://HOST:PORT (shared filesystem), or 'local'. Default: local processes.")] = None,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="List cases, planned outputs and memory; write nothing.")] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo every case, replacing outputs.")] = False,
+    iso: Iso = None, inside: Inside = None, label: Label = None, labels: Labels = None, label_table: LabelTable = None,
+    kind: Kind = None, preset: Preset = None, config: Config = None, frame: Frame = None,
+    keep_largest: KeepLargest = None, min_volume: MinVolume = None, smooth: Smooth = None, pass_band: PassBand = None,
+    decimate: Decimate = None, target_faces: TargetFaces = None, max_error: MaxError = None, raw: Raw = None,
+    fill_holes: FillHoles = None, hollow: Hollow = None, mask_smooth: MaskSmooth = None, space: Space = None,
+    center: Center = None, strict: Strict = None, normals: Normals = None, engine: Engine = None,
+    fmt: Format = "stl",
+    html: Annotated[bool, typer.Option("--html", help="Also write OUTDIR/report.html with a preview per case.")] = False,
 ) -> None:
     """Extract every case under ROOT in parallel; writes OUTDIR/manifest.csv/.json."""
     from .errors import PartialFailure
-    from .options import ExtractOptions
-    from .presets import load_config_file, load_preset
 
-    layers = []
-    if preset:
-        layers.append(load_preset(preset))
-    if config:
-        layers.append(load_config_file(config))
-    layers.append(dict(
-        iso=iso, inside=inside, label=label, labels=labels, label_table=str(label_table) if label_table else None,
-        kind=kind, frame=_frame(frame), keep_largest=keep_largest, min_volume_mm3=min_volume, smooth=smooth,
-        pass_band=pass_band, decimate=decimate, target_faces=target_faces, max_error_mm=max_error, raw=raw,
-        fill_holes=fill_holes, hollow_mm=hollow, mask_smooth_mm=mask_smooth, space=space, center=center,
-        strict=strict, normals=normals, engine=engine,
-    ))
-    opts = ExtractOptions.merged(*layers)
+    opts = _options(preset, config, iso=iso, inside=inside, label=label, labels=labels, label_table=label_table,
+                    kind=kind, frame=frame, keep_largest=keep_largest, min_volume=min_volume, smooth=smooth,
+                    pass_band=pass_band, decimate=decimate, target_faces=target_faces, max_error=max_error, raw=raw,
+                    fill_holes=fill_holes, hollow=hollow, mask_smooth=mask_smooth, space=space, center=center,
+                    strict=strict, normals=normals, engine=engine)
     from .batch.run import format_plan, run_batch
 
-    res = run_batch(root, output, opts, pattern=pattern, workers=workers, resume=resume, overwrite=overwrite,
-                    fmt=fmt, scheduler=scheduler, dry_run=dry_run, html=html)
+    with _progress():
+        res = run_batch(root, output, opts, pattern=pattern, workers=workers, resume=resume, overwrite=overwrite,
+                        fmt=fmt, scheduler=scheduler, dry_run=dry_run, html=html)
     if dry_run:
         typer.echo(format_plan(res))
         return
-    n, ok, failed, skipped = len(res.rows), res.count("ok"), res.count("failed"), res.count("skipped")
-    typer.echo(f"batch: {ok} ok, {failed} failed, {skipped} skipped of {n} case(s); manifest {res.manifest_path}")
+    n, ok, failed = len(res.rows), res.count("ok"), res.count("failed")
+    if not _state["quiet"]:
+        kept = f" ({res.kept} kept from the earlier run)" if getattr(res, "kept", 0) else ""
+        typer.echo(f"batch: {ok} ok{kept}, {failed} failed of {n} case(s); manifest {res.manifest_path}")
     if failed:
         what = "all" if failed == n else f"{failed} of"
         raise PartialFailure(f"{what} {n} case(s) failed (see {res.manifest_path}); "
@@ -353,6 +405,14 @@ def _usage_error() -> type:
     return next(c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException")
 
 
+def _usage_line(exc) -> str:
+    """A parser error as one line, pointing at the command's --help."""
+    message = " ".join(exc.format_message().split())
+    ctx = getattr(exc, "ctx", None)
+    where = ctx.command_path if ctx is not None and getattr(ctx, "command_path", None) else "mcube"
+    return f"{message} (see `{where} --help`)"
+
+
 def _main(argv: list[str]) -> int:
     from .errors import McubeError
 
@@ -378,8 +438,8 @@ def _main(argv: list[str]) -> int:
         sys.stderr.write(f"mcube: error: {' '.join(str(exc).splitlines())}\n")  # one line, always
         return exc.exit_code
     except usage_error as exc:
-        exc.show()
-        return exc.exit_code
+        sys.stderr.write(f"mcube: error: {_usage_line(exc)}\n")
+        return 2
     except (KeyboardInterrupt, typer.Abort):
         from .io.atomic import remove_partial_outputs
 

@@ -18,10 +18,12 @@ import numpy as np
 
 from . import __version__
 from .errors import EmptyResultError, UsageError, ValidationError
-from .io.atomic import atomic_write_text, check_writable
+from .io.atomic import atomic_write_text, check_folder, check_writable
+from .io.common import input_stem
 from .model import Mesh, Volume
 from .options import ExtractOptions
-from .pipeline import (MESH_EXTS, MULTI_BODY_EXTS, NORMALS_EXTS, Result, Target, input_stem, mesh_labels,
+from .progress import step
+from .pipeline import (MESH_EXTS, MULTI_BODY_EXTS, NORMALS_EXTS, Result, Target, mesh_labels,
                        mesh_one)
 
 log = logging.getLogger("mcube")
@@ -64,36 +66,45 @@ def plan_outputs(input_path: Path, output: str | Path | None, multi: bool, repor
 
 def _targets(volume: Volume | list[Volume], opts: ExtractOptions) -> tuple[list[Target], bool]:
     """Expand the loaded input into structures to mesh; returns (targets, multi)."""
-    from .labels import LabelTable, builtin_table, load_label_table, present_labels, resolve_labels
+    from .labels import LabelTable, names_for, present_labels, resolve_labels, user_table
 
-    user_table = load_label_table(opts.label_table) if opts.label_table else None
     if isinstance(volume, list):
         if volume and "frame" in volume[0].meta:  # 4-D, --frame all
             return [Target(v, opts.iso, opts.inside, name=f"frame{v.meta['frame']}") for v in volume], True
         # Per-structure masks (overlapping SEG segments, RTSTRUCT ROIs), each cropped to its box.
         ids = [int(v.meta.get("label", i + 1)) for i, v in enumerate(volume)]
         table = LabelTable.from_names({i: v.meta.get("name") or f"structure_{i}" for i, v in zip(ids, volume)})
-        keep = set(resolve_labels(opts.labels or "all", ids, table.merged(user_table)))
+        keep = set(resolve_labels(opts.labels or "all", ids, table.merged(user_table(opts.label_table))))
         return [Target(v, 0.5, "above", name=v.meta.get("name") or f"structure_{i}", color=v.meta.get("color"),
                        report_label=i) for i, v in zip(ids, volume) if i in keep], True
     if opts.label is not None:
         if volume.kind not in ("labels", "mask"):
             raise UsageError(f"--label needs a label map or mask; this input holds {volume.kind} values (try --kind labels)")
         lab = int(opts.label)
-        name = volume.label_names.get(lab) or (user_table.name(lab) if user_table and lab in user_table else None)
-        return [Target(volume, None, None, lab, name, volume.label_colors.get(lab))], False
+        table = names_for(volume, opts.label_table)
+        name = table.names.get(lab)
+        return [Target(volume, None, None, lab, name, table.colors.get(lab))], False
     if opts.labels is not None:
         if volume.kind == "mask" and str(opts.labels).strip() in ("all", "1"):
             return [Target(volume, 0.5, "above")], False
         if volume.kind != "labels":
             raise UsageError(
                 f"--labels needs a label map; this input holds {volume.kind} values (use --kind labels to force)")
-        table = LabelTable.from_volume(volume) if volume.label_names else builtin_table("totalsegmentator")
-        table = table.merged(user_table)
+        table = names_for(volume, opts.label_table)
         ids = resolve_labels(opts.labels, present_labels(volume.data), table)
-        return [Target(volume, None, None, int(i), table.name(int(i)),
-                       volume.label_colors.get(int(i)) or table.color(int(i))) for i in ids], True
+        return [Target(volume, None, None, int(i), table.name(int(i)), table.color(int(i))) for i in ids], True
+    if volume.kind == "labels":
+        raise UsageError(_which_labels_hint(volume, names_for(volume, opts.label_table), present_labels(volume.data)))
     return [Target(volume, opts.iso, opts.inside)], False
+
+
+def _which_labels_hint(volume: Volume, table, present: list[int]) -> str:
+    """A label map given without --labels: its values are structure ids, not intensities to threshold."""
+    shown = ", ".join(f"{i} {table.name(i)}" for i in present[:8])
+    more = f", ... ({len(present) - 8} more)" if len(present) > 8 else ""
+    first = table.names.get(present[0], str(present[0])) if present else "1"
+    return (f"this is a label map with {len(present)} label(s) ({shown}{more}); say which to mesh: "
+            f"--labels all (one mesh each), --labels {first}, or --kind mask for their union as one object")
 
 
 def run_extract(input_path: str | Path, output: str | Path | None, opts: ExtractOptions, *,
@@ -102,15 +113,22 @@ def run_extract(input_path: str | Path, output: str | Path | None, opts: Extract
     t_start = time.perf_counter()
     input_path = Path(input_path)
     multi_hint = opts.labels is not None or (opts.frame == "all")
+    # Everything that can be checked before loading is: a job that cannot
+    # write its outputs must fail before it does any work.
     if output is not None and not str(output).endswith(("/", "\\")) and Path(output).suffix.lower() in MESH_EXTS:
         plan = plan_outputs(input_path, output, multi_hint, report, fmt)
         check_writable(plan.mesh_path, overwrite)
         check_writable(plan.report_path, overwrite)
+    else:
+        check_folder(Path(output) if output is not None else Path("."))
+        if report is not None:
+            check_writable(Path(report), overwrite)
     t0 = time.perf_counter()
     load_args = dict(frame=opts.frame, spacing=opts.spacing, origin=opts.origin, series_uid=opts.series,
                      kind=opts.kind, reference=opts.reference)
     from .io.load import load_volume
 
+    step(f"loading {input_path.name}")
     volume = load_volume(input_path, **load_args)
     load_s = time.perf_counter() - t0
     targets, multi = _targets(volume, opts)
@@ -152,6 +170,7 @@ def run_extract(input_path: str | Path, output: str | Path | None, opts: Extract
     meshes = [_final_space(r.mesh, opts) for r in good]
     planned = [p for p in _planned_files(plan, targets) if not p.exists()]
     try:
+        step("writing")
         written = _write_meshes(plan, meshes, good, opts)
         rep = _report(input_path, header, opts, results, written, load_s, time.perf_counter() - t_start, multi)
         atomic_write_text(plan.report_path, json.dumps(rep, indent=2, default=_json_default) + "\n")
@@ -163,6 +182,7 @@ def run_extract(input_path: str | Path, output: str | Path | None, opts: Extract
                 p.unlink()
         raise
     rep["report_path"] = str(plan.report_path)
+    rep["output_paths"] = [str(w) for w in written]
     return rep
 
 
@@ -245,6 +265,8 @@ def _report(input_path, volume, opts, results, written, load_s, total_s, multi) 
         "options": {k: v for k, v in opts.to_dict().items() if v not in (None, False)},
         "warnings": warnings,
     }
+    if vol0.kind == "labels" or vol0.label_names:
+        head["label_names_from"] = vol0.meta.get("label_source")
     if multi:
         head["labels"] = [r.report for r in results]
         good = [r.report for r in results if "volume_mm3" in r.report]

@@ -17,6 +17,7 @@ import numpy as np
 from .errors import EmptyResultError
 from .model import Mesh, Volume
 from .options import ExtractOptions
+from .progress import step
 
 log = logging.getLogger("mcube")
 
@@ -44,14 +45,6 @@ class Target:
     name: str | None = None
     color: tuple | None = None
     report_label: int | None = None  # id shown in the report when not extracting by label
-
-
-def input_stem(path: Path) -> str:
-    name = path.name.rstrip("/") or "mesh"
-    for ext in (".nii.gz", ".nii", ".nrrd", ".nhdr", ".mha", ".mhd", ".npy", ".dcm"):
-        if name.lower().endswith(ext):
-            return name[: -len(ext)] or "mesh"
-    return name
 
 
 def stage_record(name: str, t0: float, mesh: Mesh) -> dict:
@@ -123,6 +116,8 @@ def process_mesh(mesh: Mesh, opts: ExtractOptions, *, label_map: bool = False) -
         return Processed(mesh, stages, warnings, reference)
     from .stages.guard import smooth_and_decimate
 
+    step("smoothing and decimating" if iterations and decimation else "smoothing" if iterations else "decimating")
+
     g = smooth_and_decimate(mesh, smooth_iterations=iterations, pass_band=opts.pass_band, decimation=decimation)
     stages += g.stages
     warnings += g.warnings
@@ -156,6 +151,7 @@ def mesh_one(target: Target, opts: ExtractOptions, *, release: bool = False, nor
         label = target.label
     voxels = None if opts.hollow_mm else inside_voxel_count(vol, iso, inside, label)
     t0 = time.perf_counter()
+    step(f"extracting {target.name}" if target.name else "extracting the surface")
     raw = extract_surface(vol, iso, inside=inside, label=label, engine=opts.engine)
     stages.append(stage_record("extract", t0, raw))
     field = None
@@ -223,6 +219,7 @@ def finish_mesh(raw: Mesh, stages: list[dict], opts: ExtractOptions, *, target: 
         mesh.normals = mesh_normals(mesh)
     t0 = time.perf_counter()
     if chk is None:  # the guarded stages did not run: validate here
+        step("checking print-readiness")
         chk = check_mesh(mesh)
     else:
         t0 -= chk.seconds
@@ -236,6 +233,7 @@ def finish_mesh(raw: Mesh, stages: list[dict], opts: ExtractOptions, *, target: 
         from .mesh.deviation import surface_deviation
 
         t0 = time.perf_counter()
+        step("measuring the deviation")
         dmax, dmean = surface_deviation(mesh, reference)
         rep["max_deviation_mm"], rep["mean_deviation_mm"] = float(dmax), float(dmean)
         stages.append({"name": "deviation", "seconds": round(time.perf_counter() - t0, 4),

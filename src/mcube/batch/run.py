@@ -332,7 +332,7 @@ def _version() -> str:
 # ---------------------------------------------------------------------------
 def report_path(case: Case, outdir: Path) -> Path:
     """Where ``run_extract`` writes the report of ``case`` (``<stem>.json`` in its folder)."""
-    from ..pipeline import input_stem
+    from ..io.common import input_stem
 
     return outdir / case.case_id / f"{input_stem(case.input)}.json"
 
@@ -717,7 +717,7 @@ def _task(case: Case, root: Path, out: Path, opts: ExtractOptions, fmt: str, ove
 
 
 def _plan(out: Path, found: Discovery, done: dict, opts: ExtractOptions, fmt: str, resume: bool) -> BatchResult:
-    from ..pipeline import input_stem
+    from ..io.common import input_stem
 
     multi = opts.labels is not None or opts.frame == "all"
     rows, planned, memory = [], {}, {}

@@ -33,12 +33,22 @@ def check_writable(path: Path, overwrite: bool) -> None:
     """Fail early (before any work) if ``path`` cannot or must not be written."""
     path = Path(path)
     if path.exists() and not overwrite:
-        raise OutputError(f"{path} already exists; pass --overwrite to replace it")
-    parent = path.parent if str(path.parent) else Path(".")
-    if parent.exists() and not parent.is_dir():
-        raise OutputError(f"cannot write {path}: {parent} is not a folder")
-    if parent.exists() and not os.access(parent, os.W_OK | os.X_OK):
-        raise OutputError(f"cannot write {path}: folder {parent} is not writable")
+        raise OutputError(f"{path} already exists; pass --overwrite to replace it (or choose another -o)")
+    check_folder(path.parent if str(path.parent) else Path("."), for_file=path)
+
+
+def check_folder(folder: Path, for_file: Path | None = None) -> None:
+    """Fail early if files cannot be created in ``folder`` (made when missing: its nearest existing
+    ancestor must then be a writable folder)."""
+    folder = Path(folder)
+    what = f"cannot write {for_file}" if for_file is not None else f"cannot write into {folder}"
+    probe = folder
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise OutputError(f"{what}: {probe} is not a folder")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise OutputError(f"{what}: folder {probe} is not writable")
 
 
 @contextlib.contextmanager

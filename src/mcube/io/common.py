@@ -301,3 +301,98 @@ def check_affine(affine: np.ndarray, what: str) -> None:
     spacing = np.linalg.norm(affine[:3, :3], axis=0)
     if np.any(spacing <= 0) or abs(np.linalg.det(affine[:3, :3])) < 1e-12 * float(np.prod(spacing)):
         raise InputFormatError(f"{what} has a degenerate voxel-to-world transform (zero spacing or collinear axes)")
+
+
+# ----------------------------------------------------------------- per-structure masks
+def crop_to_mask(mask: np.ndarray, affine: np.ndarray, offset=(0, 0, 0)) -> tuple[np.ndarray, np.ndarray, tuple[int, int, int]] | None:
+    """Crop a mask to its non-zero bounding box.
+
+    Returns ``(cropped, shifted_affine, offset)`` with ``offset`` the index of
+    the crop's first voxel in the original grid (added to ``offset`` given),
+    or None for an all-zero mask. The crop is a copy, so the full array can be
+    freed.
+    """
+    nz = [np.flatnonzero(mask.any(axis=tuple(a for a in range(3) if a != ax))) for ax in range(3)]
+    if any(n.size == 0 for n in nz):
+        return None
+    lo = [int(n[0]) for n in nz]
+    hi = [int(n[-1]) + 1 for n in nz]
+    cropped = np.array(mask[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]])
+    shifted = np.array(affine, dtype=np.float64)
+    shifted[:3, 3] = affine[:3, :3] @ np.asarray(lo, float) + affine[:3, 3]
+    return cropped, shifted, tuple(int(o) + l for o, l in zip(offset, lo))  # type: ignore[return-value]
+
+
+def combine_masks(
+    masks: Sequence[tuple[int, np.ndarray, Sequence[int]]], shape: Sequence[int]
+) -> tuple[np.ndarray, dict[tuple[int, int], int]]:
+    """Paint per-structure masks into one label map.
+
+    Parameters
+    ----------
+    masks : sequence of (label, mask, offset)
+        ``mask`` is a cropped array (non-zero = inside, or probability >= 0.5)
+        whose first voxel sits at index ``offset`` of the full grid.
+    shape : (I, J, K)
+        Full grid shape.
+
+    Returns
+    -------
+    labels : ndarray
+        uint8 or uint16 label map; where structures overlap, the later one in
+        ``masks`` wins.
+    overlaps : dict[(int, int), int]
+        Voxel counts of every overlapping pair (only pairs that overlap).
+    """
+    top = max((int(label) for label, _, _ in masks), default=0)
+    dtype = np.uint8 if top <= 255 else np.uint16 if top <= 65535 else np.uint32
+    out = np.zeros(tuple(int(s) for s in shape), dtype=dtype)
+    overlaps: dict[tuple[int, int], int] = {}
+    for label, mask, offset in masks:
+        inside = mask >= 0.5 if mask.dtype.kind == "f" else mask != 0
+        sl = tuple(slice(int(o), int(o) + n) for o, n in zip(offset, inside.shape))
+        region = out[sl]
+        clash = region[inside]
+        clash = clash[clash != 0]
+        if clash.size:
+            values, counts = np.unique(clash, return_counts=True)
+            for v, c in zip(values.tolist(), counts.tolist()):
+                key = (int(v), int(label))
+                overlaps[key] = overlaps.get(key, 0) + int(c)
+        region[inside] = label
+    return out, overlaps
+
+
+def present_labels(data: np.ndarray) -> list[int]:
+    """Sorted non-zero values in an integer label array.
+
+    Works slice by slice so that no full-size int64 copy is made (np.bincount
+    and np.unique would each make one).
+    """
+    data = np.asarray(data)
+    if data.dtype.kind not in "uib":
+        raise UsageError(f"a label map must hold integers, got {data.dtype}")
+    if data.size == 0:
+        return []
+    if data.dtype.kind == "b" or data.dtype.itemsize <= 2 and data.dtype.kind == "u":
+        counts = np.zeros(2 if data.dtype.kind == "b" else np.iinfo(data.dtype).max + 1, dtype=np.int64)
+        for k in range(data.shape[-1]):
+            counts += np.bincount(data[..., k].ravel(), minlength=counts.size)
+        found = np.flatnonzero(counts)
+    else:
+        found_set: set[int] = set()
+        for k in range(data.shape[-1]):
+            found_set.update(np.unique(data[..., k]).tolist())
+        found = np.array(sorted(found_set), dtype=np.int64)
+    if (found < 0).any():
+        raise UsageError("a label map must not hold negative values")
+    return [int(v) for v in found if v != 0]
+
+
+def input_stem(path: Path) -> str:
+    """The input's name without its volume extension (output files are named after it)."""
+    name = path.name.rstrip("/") or "mesh"
+    for ext in (".nii.gz", ".nii", ".nrrd", ".nhdr", ".mha", ".mhd", ".npy", ".dcm"):
+        if name.lower().endswith(ext):
+            return name[: -len(ext)] or "mesh"
+    return name

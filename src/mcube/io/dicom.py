@@ -789,11 +789,14 @@ def describe_series(path: str | os.PathLike, show_phi: bool = False, *, series_u
         JSON-friendly: "series" (all found), "non_image_objects", the loaded
         series' "shape", "spacing_mm", "origin_mm", "direction", "affine",
         "orientation", "value_range" (decoded, after rescale), "dtype",
-        "warnings"; "error" instead of geometry when the series cannot be
-        loaded.
-    """
-    from ..errors import McubeError
+        "warnings" (none of these when the folder holds only non-image
+        objects).
 
+    Raises
+    ------
+    McubeError
+        The series cannot be loaded (the loader's own error).
+    """
     path = Path(path)
     scan = scan_dicom(path)
     out: dict = {
@@ -811,13 +814,7 @@ def describe_series(path: str | os.PathLike, show_phi: bool = False, *, series_u
         "n_skipped_files": scan.n_skipped,
         "n_unreadable_files": len(scan.unreadable),
     }
-    try:
-        vol = load_dicom(path, series_uid=series_uid, scan=scan)
-    except McubeError as exc:
-        if not scan.series and not scan.non_image:
-            raise
-        out["error"] = str(exc)
-        vol = None
+    vol = load_dicom(path, series_uid=series_uid, scan=scan) if scan.series or not scan.non_image else None
     if vol is not None:
         m = vol.meta
         out.update({

@@ -38,7 +38,8 @@ from typing import Sequence
 import numpy as np
 
 from ..errors import EmptyResultError, GeometryError, InputFormatError, InputNotFoundError, UsageError
-from ..labels import LabelTable, combine_masks, crop_to_mask
+from .common import combine_masks, crop_to_mask
+from .label_table import LabelTable
 from ..model import Volume
 
 SEG_SOP_CLASSES = {
@@ -416,7 +417,7 @@ def _drop_undefined(data: np.ndarray, defined: set[int], meta: dict) -> np.ndarr
     frames) or unselected segments; left in, they would become spurious
     structures under ``--labels all``.
     """
-    from ..labels import present_labels
+    from .common import present_labels
 
     extra = [v for v in present_labels(data) if v not in defined]
     if not extra:

@@ -222,6 +222,8 @@ def load_itk(path, *, frame: int | str | None = None) -> Volume | list[Volume]:
         # A multi-component .seg.nrrd stores one layer per component.
         frame_names, frame_colors = segments.get(t if comps > 1 else 0, ({}, {}))
         kind = "labels" if frame_names else infer_kind(data)
+        if frame_names:
+            meta["label_source"] = "the file's 3D Slicer segment metadata"
         return Volume(
             data=data,
             affine=affine.copy(),

@@ -73,7 +73,8 @@ def _format_of(path: Path) -> str | None:
     return _sniff(path)
 
 
-def _dicom_modality(path: Path) -> str:
+def dicom_modality(path: Path) -> str:
+    """The Modality of one DICOM file (upper case; "" when absent)."""
     import pydicom
 
     try:
@@ -152,7 +153,7 @@ def load_volume(
 
         result = load_npy(path, spacing=spacing, origin=origin, frame=frame)
     else:
-        modality = "" if fmt == "dicom-dir" else _dicom_modality(path)
+        modality = "" if fmt == "dicom-dir" else dicom_modality(path)
         if modality == "SEG":
             from .dicomseg import load_seg
 
@@ -176,7 +177,29 @@ def load_volume(
         vol.meta.setdefault("warnings", [])
         if kind is not None:
             vol.kind = kind
+        _name_labels(vol, path)
     return result
+
+
+_OWN_TABLES = {"seg": "the SEG's segment labels", "rtstruct": "the RTSTRUCT's ROI names"}
+
+
+def _name_labels(vol: Volume, path: Path) -> None:
+    """Say where the label names came from; look beside the file when it carries none."""
+    if vol.label_names:
+        vol.meta.setdefault("label_source", _OWN_TABLES.get(vol.meta["source"], "the file itself"))
+        return
+    if vol.kind != "labels" or path.is_dir():
+        return
+    from .label_table import sidecar_table
+    from .common import input_stem
+
+    table, warning = sidecar_table(path, input_stem(path))
+    if warning:
+        vol.meta["warnings"].append(warning)
+    if table is not None:
+        vol.label_names, vol.label_colors = dict(table.names), dict(table.colors)
+        vol.meta["label_source"] = table.source
 
 
 def load_reference(rtstruct_path: str | os.PathLike, reference) -> Volume | None:

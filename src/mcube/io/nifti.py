@@ -49,6 +49,7 @@ import numpy as np
 
 from ..errors import InputFormatError, InputNotFoundError
 from ..model import Volume
+from .label_table import parse_caret_label_table
 from .common import (
     check_affine,
     check_memory,
@@ -249,6 +250,20 @@ def _read_frame(img, t: int | None, n_extra: int, path: Path | None = None) -> n
         return fileslice(fh, slicer, proxy.shape, proxy.dtype, proxy.offset, order=proxy.order)
 
 
+def _extension_label_table(hdr):
+    """The label table a NIfTI header extension holds (TotalSegmentator's Caret XML), or None."""
+    for ext in getattr(hdr, "extensions", ()) or ():
+        try:
+            content = ext.get_content()
+        except Exception:  # noqa: BLE001 - an unreadable extension is just not a table
+            continue
+        if isinstance(content, (bytes, str)) and b"<LabelTable" in (content if isinstance(content, bytes) else content.encode()):
+            table = parse_caret_label_table(content)
+            if table is not None:
+                return table
+    return None
+
+
 def load_nifti(path, *, frame: int | str | None = None) -> Volume | list[Volume]:
     """Load a NIfTI image as a Volume (or a list, for ``frame="all"``).
 
@@ -307,6 +322,7 @@ def load_nifti(path, *, frame: int | str | None = None) -> Volume | list[Volume]
         raise InputFormatError(f"{name}: non-finite scl_slope/scl_inter ({slope}, {inter})")
     scaled = not (slope == 1.0 and inter == 0.0)
     is_label = int(hdr["intent_code"]) == NIFTI_INTENT_LABEL
+    table = _extension_label_table(hdr)
     n_frames = dims[3] if len(dims) == 4 else 1
     extra = len(shape) - len(dims)  # trailing singleton axes, indexed away
     # Before any voxel is read: a header can claim far more than the machine
@@ -335,6 +351,12 @@ def load_nifti(path, *, frame: int | str | None = None) -> Volume | list[Volume]
         if len(dims) == 4:
             meta.update(frame=t, n_frames=n_frames)
         kind = "labels" if is_label else infer_kind(data)
-        return Volume(data=data, affine=affine.copy(), kind=kind, meta=meta)
+        names, colors = {}, {}
+        if table is not None and data.dtype.kind in "iu":
+            # The file says its values are these structures: a label map (even one with a single label).
+            kind = "labels"
+            names, colors = dict(table.names), dict(table.colors)
+            meta["label_source"] = table.source
+        return Volume(data=data, affine=affine.copy(), kind=kind, label_names=names, label_colors=colors, meta=meta)
 
     return select_frames(n_frames, frame, build)

@@ -56,7 +56,8 @@ from typing import Sequence
 import numpy as np
 
 from ..errors import EmptyResultError, GeometryError, InputFormatError, InputNotFoundError, UsageError
-from ..labels import LabelTable, combine_masks, default_color
+from .common import combine_masks
+from .label_table import LabelTable, default_color
 from ..model import Volume
 
 RTSTRUCT_SOP_CLASS = "1.2.840.10008.5.1.4.1.1.481.3"

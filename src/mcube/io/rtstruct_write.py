@@ -379,7 +379,7 @@ def load_structures(paths: Sequence[str | os.PathLike], *, labels: str | None = 
 
 
 def _stem(p: Path) -> str:
-    from ..pipeline import input_stem
+    from .common import input_stem
 
     return input_stem(p)
 
@@ -451,7 +451,7 @@ def write_rtstruct(meshes_or_masks, reference_ct_folder: str | os.PathLike, path
     OutputError
         ``path`` exists (``overwrite=False``) or cannot be written.
     """
-    from ..labels import default_color
+    from .label_table import default_color
     from .atomic import check_writable
 
     path = Path(path)

@@ -120,7 +120,7 @@ def _check_views(views: Sequence[str]) -> list[str]:
 
 
 def _colors(meshes: list[Mesh]) -> list[tuple[int, int, int]]:
-    from ..labels import default_color
+    from ..io.label_table import default_color
 
     out = []
     for i, m in enumerate(meshes):
@@ -540,7 +540,7 @@ def report_meshes(report: dict | str | os.PathLike) -> list[Mesh]:
     """
     from ..errors import InputFormatError, InputNotFoundError
     from ..io.mesh_read import read_mesh
-    from ..labels import default_color
+    from ..io.label_table import default_color
 
     if not isinstance(report, dict):
         rp = Path(report)
