@@ -222,3 +222,50 @@ def test_fill_cavities_mask_and_label():
     assert fill_cavities(lab, label=4).data.sum() == solid.sum()
     with pytest.raises(EmptyResultError):
         fill_cavities(lab, label=9)
+
+
+# --------------------------------------------------------------------- topology of a hollow
+def test_a_wall_that_would_break_through_is_refused_with_a_wall_that_works():
+    """A 12 mm ball in 3 mm voxels: a 3 mm wall tunnels through (outside and cavity meet within a
+    grid cell); the refusal says where and names a wall that works, and that wall gives one cavity."""
+    from mcube.mesh.shells import shells
+
+    n, h = 14, 3.0
+    d = np.sqrt(((np.indices((n, n, n)) - 6.8) ** 2).sum(0)) * h
+    vol = Volume((d < 12.0).astype(np.uint8), np.diag([h, h, h, 1.0]), kind="mask")
+    with pytest.raises(UsageError, match=r"break through .* mm LPS.*--hollow \d+(\.5)? keeps the wall closed") as exc:
+        hollow(vol, 3.0)
+    assert "\n" not in str(exc.value)
+    import re
+
+    works = float(re.search(r"--hollow (\S+) keeps the wall closed", str(exc.value)).group(1))
+    ok = hollow(vol, works)  # the wall the message names does work
+    got = shells(extract_surface(ok, 0.5))
+    assert [s.inward for s in got] == [False, True] and [s.euler for s in got] == [2, 2]
+
+
+@pytest.mark.shared
+@pytest.mark.slow
+def test_liver_hollow_keeps_its_topology_or_is_refused(tmp_path, shared):
+    """issue #18.1: at 4 mm the liver's wall tunnelled through 65 times; now it is refused, and 6 mm is
+    the liver's own surface (its mask's marching-cubes surface has Euler -6: vessels pass through it)
+    and one cavity with no more handles (-2: the wall around the two thinnest tunnels stays solid)."""
+    import json
+
+    from mcube.cli import main
+
+    liver = shared("totalsegmentator", "example_seg_fast", "liver.nii.gz")
+    with pytest.raises(SystemExit) as exc:
+        main(["extract", str(liver), "--preset", "mask", "--hollow", "4", "-o", str(tmp_path / "h4.stl")])
+    assert exc.value.code == 2 and not (tmp_path / "h4.stl").exists()
+    with pytest.raises(SystemExit) as exc:
+        main(["extract", str(liver), "--preset", "mask", "--hollow", "6", "-o", str(tmp_path / "h6.stl")])
+    assert exc.value.code == 0
+    rep = json.loads((tmp_path / "h6.json").read_text())
+    solid = json.loads(json.dumps(rep))  # (for the message below)
+    assert rep["print_ready"], solid["problems"]
+    outer = [s for s in rep["shells"] if not s["inward"]]
+    inner = [s for s in rep["shells"] if s["inward"]]
+    assert len(outer) == 1 and len(inner) == 1 and rep["cavities"] == 1
+    assert outer[0]["euler"] == -6 and inner[0]["euler"] == -2
+    assert 0.3 < rep["material_volume_mm3"] / outer[0]["volume_mm3"] < 0.6

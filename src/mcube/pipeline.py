@@ -163,8 +163,37 @@ def mesh_one(target: Target, opts: ExtractOptions, *, release: bool = False, nor
     res = finish_mesh(raw, stages, opts, target=target, iso=iso, inside=inside,
                       voxel_volume_mm3=voxel_volume, normals_field=field, normals=normals)
     if opts.hollow_mm:
-        res.report["material_volume_mm3"] = res.report["volume_mm3"]
+        _hollow_report(res, raw)
     return res
+
+
+def _hollow_report(res: Result, raw: Mesh) -> None:
+    """Each shell's topology in the report, and a problem when the final hollow's topology is not the extracted one's.
+
+    A hollowed part is its own outer shells plus cavity shells (inward), no
+    cavity with more handles than the part (fewer is fine: the wall around a
+    thin tunnel of the part stays solid); smoothing and decimation must not
+    change any shell's Euler characteristic.
+    """
+    from .mesh.shells import shells
+
+    rep = res.report
+    rep["material_volume_mm3"] = rep["volume_mm3"]
+    final, extracted = shells(res.mesh), shells(raw)
+    rep["shells"] = [s.as_dict() for s in final]
+    rep["cavities"] = sum(s.inward for s in final)
+    problems = []
+    if sorted(s.euler for s in final) != sorted(s.euler for s in extracted):
+        problems.append("hollow: smoothing or decimation changed the shells' topology "
+                        f"(Euler characteristics {sorted(s.euler for s in extracted)} -> {sorted(s.euler for s in final)})")
+    outer = [s for s in final if not s.inward]
+    cavities = [s for s in final if s.inward]
+    if outer and any(c.euler < min(s.euler for s in outer) for c in cavities):
+        problems.append(f"hollow: a cavity has more handles than the part (Euler {[c.euler for c in cavities]} "
+                        f"inside {[s.euler for s in outer]})")
+    if problems:
+        rep["problems"] = list(rep.get("problems", [])) + problems
+        rep["print_ready"] = False
 
 
 def mesh_labels(volume: Volume, targets: list[Target], opts: ExtractOptions, *, normals: bool = True) -> list[Result]:
@@ -268,7 +297,7 @@ def _volume_stages(vol: Volume, iso, inside, label, opts):
         from .stages.hollow import hollow
 
         t0 = time.perf_counter()
-        vol = hollow(vol, opts.hollow_mm, level=iso, inside=inside)
+        vol = hollow(vol, opts.hollow_mm, level=iso, inside=inside, engine=opts.engine)
         iso, inside = 0.5, "above"
         stages.append({"name": "hollow", "seconds": round(time.perf_counter() - t0, 4)})
     return vol, iso, inside, stages

@@ -47,7 +47,7 @@ _BATCH = 1_000_000
 
 
 def hollow(volume: Volume, wall_mm: float, *, level: float | None = None, inside: str | None = None,
-           label: int | None = None, min_cavity_mm3: float | None = None, engine: str = "skimage") -> Volume:
+           label: int | None = None, min_cavity_mm3: float | None = None, engine: str = "fast") -> Volume:
     """A shell of thickness ``wall_mm`` as a volume to extract at 0.5 (inside above).
 
     Parameters
@@ -77,10 +77,83 @@ def hollow(volume: Volume, wall_mm: float, *, level: float | None = None, inside
     Raises
     ------
     UsageError
-        Non-positive wall, or a wall thinner than the largest voxel spacing.
+        Non-positive wall, a wall thinner than the largest voxel spacing, or
+        a wall that would break through to the cavity somewhere (where the
+        part is thinner than twice the wall, or the voxels too coarse to keep
+        outside and cavity apart): the message says where and which wall
+        thickness works.
     EmptyResultError
         Nothing inside at the level.
     """
+    out, breaches = _shell(volume, wall_mm, level=level, inside=inside, label=label,
+                           min_cavity_mm3=min_cavity_mm3, engine=engine)
+    if breaches.size:
+        raise UsageError(_breach_message(volume, out, breaches, wall_mm, level, inside, label, min_cavity_mm3, engine))
+    return out
+
+
+#: Walls tried, as multiples of the one asked for, to suggest one that works.
+_SUGGEST = (1.25, 1.5, 2.0, 3.0)
+
+
+def _breach_message(volume, out, breaches, wall_mm, level, inside, label, min_cavity_mm3, engine) -> str:
+    where = out.index_to_world(np.stack(np.unravel_index(breaches[:1], out.shape), axis=1))[0]
+    spot = ", ".join(f"{c:.0f}" for c in where)
+    hmax = float(volume.spacing.max())
+    works = None
+    for f in _SUGGEST:
+        trial = float(np.ceil(wall_mm * f * 2) / 2)  # half-millimetre steps
+        got, left = _shell(volume, trial, level=level, inside=inside, label=label,
+                           min_cavity_mm3=min_cavity_mm3, engine=engine)
+        if not left.size:
+            works = (trial, got.meta["cavities"])
+            break
+    hint = (f"--hollow {works[0]:g} keeps the wall closed ({works[1]} cavit{'y' if works[1] == 1 else 'ies'})"
+            if works else "no wall up to 3x this one keeps the cavity closed")
+    return (f"--hollow {wall_mm:g}: the wall would break through to the cavity (first near "
+            f"({spot}) mm LPS), where the part is thinner than about twice the wall or its {hmax:g} mm voxels are "
+            f"too coarse; {hint}, or resample the volume to voxels of {wall_mm / 3:.2g} mm or less")
+
+
+def _breaches(g: np.ndarray, m: np.ndarray, affine: np.ndarray, outer, cavities: int, engine: str) -> np.ndarray:
+    """Where the shell's wall fails: flat indices of cells near which the extracted hollow differs
+    in topology from the part; empty when it does not.
+
+    The extracted shell must be the part's own surface (the same shells with
+    the same Euler characteristics) plus cavities facing inward, none with
+    more handles than the part. Marching
+    cubes joins outside and cavity where the two meet in one grid cell with
+    the wall between them only along a diagonal: a tunnel. Those cells are
+    where it can happen, so they locate the failure for the message.
+    """
+    from scipy import ndimage
+
+    from ..mesh.shells import shells
+    from .extract import extract_surface
+
+    low = g < 0.5
+    if not (low & m).any():
+        return np.zeros(0, dtype=np.int64)
+    got = shells(extract_surface(Volume(g, affine, kind="probability"), 0.5, engine=engine))
+    want = sorted(s.euler for s in shells(outer) if not s.inward)
+    inward = [s for s in got if s.inward]
+    # Every cavity kept is a closed inward shell (one that opened to the
+    # outside merges with the part's surface, whatever that does to its Euler
+    # characteristic); a cavity may have fewer handles than the part (the
+    # wall around a thin tunnel is solid), never more (the offset surface
+    # pinching).
+    if sorted(s.euler for s in got if not s.inward) == want and len(inward) == cavities and all(
+            s.euler >= min(want) for s in inward):
+        return np.zeros(0, dtype=np.int64)
+    # 2x2x2 blocks holding both outside and cavity voxels (the same block for both filters)
+    o_near = ndimage.maximum_filter(low & ~m, size=2, origin=-1)
+    c_near = ndimage.maximum_filter(low & m, size=2, origin=-1)
+    cells = np.flatnonzero(o_near & c_near)
+    return cells if cells.size else np.flatnonzero(low & m)[:1]
+
+
+def _shell(volume: Volume, wall_mm: float, *, level, inside, label, min_cavity_mm3, engine) -> tuple[Volume, np.ndarray]:
+    """The shell field of :func:`hollow` and the cells where its wall breaks through."""
     from scipy import ndimage
 
     from .extract import _inside_mask, extract_surface, resolve_iso, tie_free_level
@@ -94,15 +167,18 @@ def hollow(volume: Volume, wall_mm: float, *, level: float | None = None, inside
         raise UsageError(f"wall of {wall:g} mm is thinner than the voxel spacing ({hmax:g} mm); "
                          "use a thicker wall or resample the volume finer")
     data = volume.data
+    binary = label is not None or volume.kind in ("mask", "labels") or data.dtype == bool
     if label is not None:
         mask = data == int(label)
         if not mask.any():
             raise EmptyResultError(f"label {label} is not present")
         outer = extract_surface(volume, label=int(label), engine=engine)
+        src, lvl, side = mask.view(np.uint8), 0.5, "above"
     else:
         iso, side = resolve_iso(volume, level, inside)
         src = data.view(np.uint8) if data.dtype == bool else data
-        mask = _inside_mask(src, tie_free_level(src, iso, side), side)
+        lvl = tie_free_level(src, iso, side)
+        mask = _inside_mask(src, lvl, side)
         outer = extract_surface(volume, iso, inside=side, engine=engine)
 
     # Crop to the object with a margin of 2 voxels of outside (padded beyond
@@ -115,65 +191,73 @@ def hollow(volume: Volume, wall_mm: float, *, level: float | None = None, inside
     hi = np.array([s.stop for s in box]) + pad
     src_lo = np.maximum(lo, 0)
     src_hi = np.minimum(hi, data.shape)
+    inner_sl = tuple(slice(a - l, b - l) for a, b, l in zip(src_lo, src_hi, lo))
+    outer_sl = tuple(slice(a, b) for a, b in zip(src_lo, src_hi))
     m = np.zeros(tuple(hi - lo), dtype=bool)
-    m[tuple(slice(a - l, b - l) for a, b, l in zip(src_lo, src_hi, lo))] = mask[
-        tuple(slice(a, b) for a, b in zip(src_lo, src_hi))]
+    m[inner_sl] = mask[outer_sl]
     affine = volume.affine.copy()
     affine[:3, 3] = volume.affine[:3, :3] @ lo.astype(float) + volume.affine[:3, 3]
 
-    # Which voxels need exact distances (see module docs for the bounds).
-    diag = _max_cell_diagonal(volume.affine)
-    reach = wall + hmax + diag
-    depth = bounded_depth(m, spacing, reach + hmax)
-    outer_band = (ndimage.binary_dilation(m) & ~m) | (m & (depth <= hmax + diag))
-    inner_band = m & (depth >= wall - hmax - diag) & (depth <= reach)
+    # The outer face is the extraction's own surface, exactly: a linear map of
+    # the input's values to 0.5 at the level (marching cubes interpolates the
+    # same crossings and resolves the same saddles, so the part keeps its
+    # topology and position), scaled so no voxel next to the surface clips.
+    sign = 1.0 if side == "above" else -1.0
+    f_outer = np.zeros(m.shape, dtype=np.float32)
+    near = ndimage.binary_dilation(m) ^ ndimage.binary_erosion(m)
+    vals = np.full(m.shape, np.nan, dtype=np.float64)
+    vals[inner_sl] = sign * (src[outer_sl].astype(np.float64) - float(lvl))
+    scale = 2.0 * float(np.nanmax(np.abs(vals[near]))) if np.isfinite(vals[near]).any() else 1.0
+    f_outer[:] = np.clip(0.5 + np.nan_to_num(vals, nan=-scale) / max(scale, 1e-30), 0.0, 1.0)
+    del vals
+
+    # The inner face: exact distances ``si`` to the reference surface for the
+    # voxels near it (see module docs for the bounds), ``0.5 + (wall + si) / c``.
     # A binary mask's surface is terraced (+-0.3 voxel); the distance from deep
     # voxels sees the innermost terrace corners, thickening the wall by ~0.15
     # voxel on average (+6.5 % material on an r = 20 voxel sphere). The inner
     # face is therefore measured from a Taubin-smoothed copy of the outer
-    # surface, the one the pipeline's smoothing will approach; the outer face
-    # itself stays the raw surface.
-    binary = label is not None or volume.kind in ("mask", "labels") or data.dtype == bool
+    # surface, the one the pipeline's smoothing will approach.
+    diag = _max_cell_diagonal(volume.affine)
+    reach = wall + hmax + diag
+    depth = bounded_depth(m, spacing, reach + hmax)
+    inner_band = m & (depth >= wall - hmax - diag) & (depth <= reach)
     ref = _taubin(outer.vertices, outer.faces) if binary else outer.vertices
-    union = outer_band | inner_band
-    idx = np.flatnonzero(union)
-    in_o, in_i = outer_band.ravel()[idx], inner_band.ravel()[idx]
-    # Signed distance to the raw surface (outer face) and to the reference
-    # (inner face). Outside the outer band the first is replaced by -depth,
-    # which is below -(hmax + diag) there and so never wins the max below;
-    # outside the inner band the second by the first.
-    so_u = -depth.ravel()[idx].astype(np.float64)
-    so_u[in_o] = _signed_distances(idx[in_o], m, affine, outer.vertices, outer.faces)
-    si_u = so_u.copy()
-    si_u[in_i] = _signed_distances(idx[in_i], m, affine, ref, outer.faces) if binary else so_u[in_i]
-    if not binary:
-        need = in_i & ~in_o
-        si_u[need] = _signed_distances(idx[need], m, affine, outer.vertices, outer.faces)
+    idx = np.flatnonzero(inner_band)
+    si = _signed_distances(idx, m, affine, ref, outer.faces)
+    # c = 2 voxels: both ends of every grid edge crossing the inner face stay
+    # unclipped (linear interpolation exact), and a wall of one voxel or more
+    # already reaches 1 at the outer face, which the minimum then leaves alone.
+    c = 2.0 * hmax
+    f_inner = np.zeros(m.shape, dtype=np.float32)
+    f_inner[~m | (depth < wall - hmax - diag)] = 1.0  # in the wall (or outside, where f_outer decides)
+    f_inner.ravel()[idx] = np.clip(0.5 + (wall + si) / c, 0.0, 1.0)
+    g = np.minimum(f_outer, f_inner)
+    del f_outer, f_inner
 
-    c = 4.0 * hmax
-    g = np.zeros(m.shape, dtype=np.float32)
-    # Voxels without exact distances: between the two faces -> in the wall;
-    # deeper than the inner face -> cavity; outside -> 0.
-    g[m & ~union & (depth < wall - hmax - diag)] = 1.0
-    g.ravel()[idx] = np.clip(0.5 - np.maximum(so_u, -wall - si_u) / c, 0.0, 1.0)
-
-    # Cavities too small to be worth it stay solid.
-    cavity = m & (g < 0.5)
-    lab, n_cav = ndimage.label(cavity)
-    kept = n_cav
-    if n_cav:
-        vox_mm3 = volume.voxel_volume_mm3
-        min_vox = 8 if min_cavity_mm3 is None else float(min_cavity_mm3) / vox_mm3
-        sizes = np.bincount(lab.ravel(), minlength=n_cav + 1)
-        small = np.flatnonzero(sizes < min_vox)
-        small = small[small > 0]
-        if small.size:
-            g[np.isin(lab, small)] = 1.0
-            kept = n_cav - small.size
+    # Everything below 0.5 is either the outside, a cavity worth keeping, or
+    # filled: cavities too small to be worth it (a pocket of a few voxels
+    # traps resin and saves nothing) and pits of the outside that touch it
+    # only along an edge or a corner (marching cubes could close them into a
+    # void inside the wall). Components in 6-connectivity, so what stays open
+    # is face-connected, which marching cubes keeps connected.
+    low = g < 0.5
+    lab, n_low = ndimage.label(low)
+    rim = np.unique(np.concatenate([lab[0].ravel(), lab[-1].ravel(), lab[:, 0].ravel(), lab[:, -1].ravel(),
+                                    lab[:, :, 0].ravel(), lab[:, :, -1].ravel()]))
+    sizes = np.bincount(lab.ravel(), minlength=n_low + 1)
+    min_vox = 8 if min_cavity_mm3 is None else float(min_cavity_mm3) / volume.voxel_volume_mm3
+    exterior = np.zeros(n_low + 1, dtype=bool)
+    exterior[rim] = True
+    keep = exterior | (sizes >= min_vox)
+    keep[0] = True  # (label 0: everything at or above 0.5)
+    g[~keep[lab]] = 1.0
+    kept = int(np.count_nonzero(keep[1:] & ~exterior[1:]))
     del lab
     meta = dict(volume.meta, hollow_wall_mm=wall, cavities=int(kept), crop_offset=lo.tolist())
-    return Volume(g, affine, kind="probability", label_names=dict(volume.label_names),
-                  label_colors=dict(volume.label_colors), meta=meta)
+    out = Volume(g, affine, kind="probability", label_names=dict(volume.label_names),
+                 label_colors=dict(volume.label_colors), meta=meta)
+    return out, _breaches(g, m, affine, outer, kept, engine)
 
 
 def _signed_distances(idx, m, affine, vertices, faces) -> np.ndarray:
