@@ -24,7 +24,7 @@ import pytest
 
 import dicom_factory as F
 import phantoms as P
-from mcube.batch import run as B
+from mcube.batch import case as BC, local as BL, manifest as BM, run as B
 from mcube.batch.discover import discover_cases, glob_regex, series_suffix
 from mcube.options import ExtractOptions
 
@@ -318,7 +318,7 @@ def fake_case(task):
         time.sleep(0.2)  # let the others be in flight
         os._exit(137)
     time.sleep(0.05)
-    row = B._empty_row(task["case"], task["rel_input"], "ok")
+    row = BC.empty_row(task["case"], task["rel_input"], "ok")
     row["seconds"] = 0.05
     row["faces"] = os.getpid()
     return row
@@ -328,10 +328,10 @@ def test_dead_worker_is_one_failed_row_and_the_rest_complete(tmp_path):
     names = ["a", "b", "crash", "c", "d", "e", "f", "g", "h", "i"]
     tasks = [{"case": c, "rel_input": c, "case_dir": str(tmp_path / c)} for c in names]
     rows = []
-    B.run_local(tasks, 2, rows.append, fn=fake_case, cases_per_worker=3)
+    BL.run_local(tasks, 2, rows.append, fn=fake_case, cases_per_worker=3)
     by = {r["case"]: r for r in rows}
     assert sorted(by) == sorted(names) and len(rows) == len(names)
-    assert by["crash"]["status"] == "failed" and by["crash"]["error"] == B.WORKER_DIED
+    assert by["crash"]["status"] == "failed" and by["crash"]["error"] == BC.WORKER_DIED
     assert all(by[c]["status"] == "ok" for c in names if c != "crash")
     # Worker processes are reused for at most cases_per_worker cases, then replaced.
     pids = [by[c]["faces"] for c in names if c != "crash"]
@@ -358,12 +358,12 @@ def test_memory_guard_fails_cases_that_cannot_fit(tree, tmp_path):
 def test_mesh_file_ok_checks_stl_size_and_faces(tmp_path):
     p = tmp_path / "m.stl"
     p.write_bytes(b"\0" * 80 + (3).to_bytes(4, "little") + b"\0" * 150)
-    assert B.mesh_file_ok(p, 3) and B.mesh_file_ok(p)
-    assert not B.mesh_file_ok(p, 4)
+    assert BM.mesh_file_ok(p, 3) and BM.mesh_file_ok(p)
+    assert not BM.mesh_file_ok(p, 4)
     p.write_bytes(p.read_bytes()[:-10])  # cut short
-    assert not B.mesh_file_ok(p, 3)
+    assert not BM.mesh_file_ok(p, 3)
     p.write_bytes(b"")
-    assert not B.mesh_file_ok(p)
+    assert not BM.mesh_file_ok(p)
 
 
 # ------------------------------------------------------ errors and exit codes ---
@@ -419,10 +419,12 @@ def test_resume_after_sigkill_redoes_only_what_is_missing(tmp_path):
     for rep, mtime in before.items():
         assert (after[rep] == mtime) == (rep != first), rep  # untouched, except the truncated one
     rows = _rows(out)
-    skipped = {c for c in before if c != first}
-    assert {c for c, r in rows.items() if r["status"] == "skipped"} == skipped
-    assert all(r["status"] == "ok" for c, r in rows.items() if c not in skipped)
+    # issue #18.8: what the earlier run finished is listed as ok, with its figures
+    assert all(r["status"] == "ok" for r in rows.values())
     assert all(r["volume_ml"] == pytest.approx(_sphere_ml(8.0 + int(c[1:3])), rel=0.03) for c, r in rows.items())
+    assert all(r["print_ready"] in (True, "True") for r in rows.values())
+    kept = len(before) - 1
+    assert f"6 ok ({kept} kept from the earlier run)" in res.stdout
     assert not list(out.rglob(".mcube-tmp-*"))
 
 

@@ -48,7 +48,8 @@ def _case(outdir: Path, case: str, mesh_list: list[tuple[str, Mesh]], vol_ml: fl
     return {"case": case, "input": f"{case}/img.nii.gz", "status": "ok", "error": "",
             "outputs": [f"{case}/{n}.stl" for n, _ in mesh_list], "report": f"{case}/img.json", "seconds": 1.0,
             "volume_ml": vol_ml, "surface_area_mm2": 100.0 * vol_ml, "faces": sum(m.n_faces for _, m in mesh_list),
-            "watertight": True, "n_labels": len(labels) if labels else None, "labels": labels}
+            "watertight": True, "print_ready": case != "case_d", "n_labels": len(labels) if labels else None,
+            "labels": labels}
 
 
 @pytest.fixture
@@ -111,6 +112,14 @@ def test_report_static(batch_out):
     # The error text is escaped, not markup.
     assert "<script>alert(1)</script>" not in text and "&lt;script&gt;alert(1)&lt;/script&gt; &amp; slices" in text
     assert "33.510" in text and "268.080" in text and "no preview" in text
+    # issue #18.8: a print-ready column, per case and per label
+    heads = re.findall(r'<th scope="col"[^>]*>([^<]*)</th>', text)
+    assert "Print-ready" in heads
+    col = heads.index("Print-ready")
+    row_b = re.search(r'<tr class="ok" data-case="case_b">(.*?)</tr>', text).group(1)
+    assert re.findall(r"<td[^>]*>(.*?)</td>", row_b)[col] == "yes"
+    row_d = re.search(r'<tr class="ok" data-case="case_d">(.*?)</tr>', text).group(1)
+    assert re.findall(r"<td[^>]*>(.*?)</td>", row_d)[col] == "no"
     # Previews are reused when newer than the report.
     mtime = (out / "case_b" / "preview.png").stat().st_mtime_ns
     write_html_report(out, rows)

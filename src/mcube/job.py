@@ -276,6 +276,7 @@ def _report(input_path, volume, opts, results, written, load_s, total_s, multi) 
         head["faces"] = int(sum(g["faces"] for g in good))
         head["watertight"] = all(g["watertight"] for g in good)
         head["manifold"] = all(g["manifold"] for g in good)
+        head["print_ready"] = all(g.get("print_ready") for g in good)
         return head
     r = results[0].report
     if opts.space == "RAS" and r.get("bbox_mm"):

@@ -40,7 +40,6 @@ th[aria-sort=ascending]::after{content:" \\25B2"}
 th[aria-sort=descending]::after{content:" \\25BC"}
 td.num{text-align:right;font-variant-numeric:tabular-nums}
 tr.failed td{background:#fff1f0}
-tr.skipped td{color:#555}
 span.status{font-weight:600}
 tr.ok span.status{color:#17803d}
 tr.failed span.status{color:#c0262d}
@@ -86,6 +85,7 @@ COLUMNS = [  # header, data type, sortable
     ("Surface area (mm²)", "num", True),
     ("Faces", "num", True),
     ("Watertight", "text", True),
+    ("Print-ready", "text", True),
     ("Labels", "num", True),
     ("Error", "text", True),
 ]
@@ -115,7 +115,7 @@ def case_preview(outdir: Path, row: dict, *, size: tuple[int, int] = PREVIEW_SIZ
     from .preview import render_preview, report_meshes
 
     outputs = row.get("outputs") or []
-    if row.get("status") not in ("ok", "skipped") or not outputs or not row.get("report"):
+    if row.get("status") != "ok" or not outputs or not row.get("report"):
         return None
     report = outdir / row["report"]
     target = report.parent / PREVIEW_NAME
@@ -159,11 +159,12 @@ def _labels_cell(labels: list[dict] | None) -> str:
         f"<td class=\"num\">{_fmt(e.get('volume_ml'), 3)}</td>"
         f"<td class=\"num\">{_fmt(e.get('surface_area_mm2'), 1)}</td>"
         f"<td class=\"num\">{_fmt(e.get('faces'), 0)}</td><td>{_yes_no(e.get('watertight'))}</td>"
+        f"<td>{_yes_no(e.get('print_ready'))}</td>"
         f"<td>{_esc(e.get('error'))}</td></tr>"
         for e in labels
     )
     inner = ("<table><thead><tr><th>id</th><th>name</th><th>mL</th><th>mm²</th><th>faces</th><th>watertight</th>"
-             f"<th>error</th></tr></thead><tbody>{rows}</tbody></table>")
+             f"<th>print-ready</th><th>error</th></tr></thead><tbody>{rows}</tbody></table>")
     return f'<td class="num" data-v="{len(labels)}"><details><summary>{len(labels)}</summary>{inner}</details></td>'
 
 
@@ -173,7 +174,7 @@ def _yes_no(v) -> str:
 
 def _row_html(outdir: Path, row: dict, preview: Path | None) -> str:
     status = str(row.get("status") or "")
-    cls = status if status in ("ok", "failed", "skipped", "interrupted", "pending") else "other"
+    cls = status if status in ("ok", "failed", "interrupted", "pending") else "other"
     cells = []
     thumb = _thumbnail(preview) if preview is not None else None
     if thumb is not None:
@@ -189,8 +190,9 @@ def _row_html(outdir: Path, row: dict, preview: Path | None) -> str:
     for key, digits in (("volume_ml", 3), ("surface_area_mm2", 1), ("faces", 0)):
         v = row.get(key)
         cells.append(f'<td class="num" data-v="{"" if v is None else _esc(v)}">{_fmt(v, digits)}</td>')
-    wt = _yes_no(row.get("watertight"))
-    cells.append(f'<td data-v="{wt}">{wt}</td>')
+    for key in ("watertight", "print_ready"):
+        yn = _yes_no(row.get(key))
+        cells.append(f'<td data-v="{yn}">{yn}</td>')
     cells.append(_labels_cell(row.get("labels")))
     cells.append(f'<td class="err" data-v="{_esc(row.get("error"))}">{_esc(row.get("error"))}</td>')
     return f'<tr class="{cls}" data-case="{_esc(row.get("case"))}">{"".join(cells)}</tr>'
