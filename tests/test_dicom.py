@@ -594,7 +594,7 @@ def test_lean_header_reader_agrees_with_pydicom(tmp_path, ts):
 
 
 def test_lean_header_reader_declines_what_it_does_not_handle(tmp_path):
-    from mcube.io.dicom_scan import read_header_lean
+    from mcube.io.dicom_header import read_header_lean
 
     data = ramp((6, 5, 4))
     bare = fac.write_series(tmp_path / "bare", data, OBLIQUE, preamble=False)

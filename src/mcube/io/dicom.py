@@ -68,9 +68,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import GeometryError, InputFormatError, InputNotFoundError, ResourceError, UsageError
+from ..errors import GeometryError, InputFormatError, InputNotFoundError, UsageError
 from ..model import Volume
 from .common import check_memory
+from .dicom_pixels import (IMPLICIT_LE, CorruptFile, Decoder, Frame, check_pixels, fill_volume, fmt_xyz,
+                           integer_rescale, is_truncated)
 from .dicom_scan import (
     DicomScan,
     SeriesInfo,
@@ -89,49 +91,16 @@ TILT_WARN_DEG = 0.01      # tilt below this is rounding in the positions
 LINE_TOL_PIXELS = 0.1     # slice origins must lie on a line to this fraction of a pixel
 MAX_GAP_STEPS = 5.0       # wider gaps are not interpolated: that would invent anatomy
 
-PIXEL_TAGS = [
-    "SamplesPerPixel", "PhotometricInterpretation", "PlanarConfiguration", "Rows",
-    "Columns", "BitsAllocated", "BitsStored", "HighBit", "PixelRepresentation",
-    "NumberOfFrames", "ExtendedOffsetTable", "ExtendedOffsetTableLengths",
-    "FloatPixelData", "DoubleFloatPixelData", "PixelData",
-]
-
-_IMPLICIT_LE, _EXPLICIT_LE, _EXPLICIT_BE = "1.2.840.10008.1.2", "1.2.840.10008.1.2.1", "1.2.840.10008.1.2.2"
-
-
-@dataclass
-class _Frame:
-    """One 2-D image: a single-frame file or one frame of a multi-frame file."""
-
-    header: SliceHeader
-    frame: int | None          # 0-based frame index in a multi-frame file
-    position: np.ndarray
-    orientation: np.ndarray
-    pixel_spacing: tuple[float, float]
-    slope: float
-    intercept: float
-    depth: float = 0.0
-
 
 @dataclass
 class _Plan:
-    slots: list[list[_Frame]]               # unique positions in order, duplicates grouped
+    slots: list[list[Frame]]               # unique positions in order, duplicates grouped
     targets: list[tuple[int, int, float]]   # per output slice: slot a, slot b, weight of b
     affine: np.ndarray
     positions: np.ndarray                   # (n_out, 3) LPS of each output slice origin
     warnings: list[str] = field(default_factory=list)
     tilt_deg: float = 0.0
     resampled: bool = False
-
-
-class _CorruptFile(Exception):
-    def __init__(self, path: Path):
-        super().__init__(str(path))
-        self.path = path
-
-
-def _fmt_xyz(p) -> str:
-    return "(" + ", ".join(f"{v:.2f}" for v in p) + ") mm"
 
 
 def _fmt_iop(o) -> str:
@@ -147,14 +116,14 @@ def _fg_item(fg, seq: str):
     return None
 
 
-def _frames_of(header: SliceHeader) -> list[_Frame]:
+def _frames_of(header: SliceHeader) -> list[Frame]:
     """Every 2-D frame of one file with its own position and rescale."""
     if header.n_frames <= 1:
         if header.position is None or header.orientation is None:
             return []
         if header.pixel_spacing is None:
             raise GeometryError(f"{header.path} has no PixelSpacing; it cannot be placed in patient space")
-        return [_Frame(header, None, np.array(header.position), np.array(header.orientation),
+        return [Frame(header, None, np.array(header.position), np.array(header.orientation),
                        header.pixel_spacing, header.slope, header.intercept)]
     ds = header.dataset
     shared = _fg_item(ds, "SharedFunctionalGroupsSequence")
@@ -182,7 +151,7 @@ def _frames_of(header: SliceHeader) -> list[_Frame]:
                     f"{header.path}: multi-frame image without per-frame position, orientation "
                     "or pixel spacing; it cannot be placed in patient space"
                 )
-            frames.append(_Frame(header, f, np.array(pos), np.array(iop), ps,
+            frames.append(Frame(header, f, np.array(pos), np.array(iop), ps,
                                  header.slope if slope is None else slope,
                                  header.intercept if intercept is None else intercept))
         return frames
@@ -193,7 +162,7 @@ def _frames_of(header: SliceHeader) -> list[_Frame]:
         iop = np.array(header.orientation)
         normal = np.cross(iop[:3], iop[3:])
         normal /= np.linalg.norm(normal)
-        return [_Frame(header, f, np.array(header.position) + float(o) * normal, iop,
+        return [Frame(header, f, np.array(header.position) + float(o) * normal, iop,
                        header.pixel_spacing, header.slope, header.intercept)
                 for f, o in enumerate(offsets)]
     raise InputFormatError(
@@ -202,7 +171,7 @@ def _frames_of(header: SliceHeader) -> list[_Frame]:
     )
 
 
-def _consistent_frames(frames: list[_Frame], warnings: list[str]) -> list[_Frame]:
+def _consistent_frames(frames: list[Frame], warnings: list[str]) -> list[Frame]:
     """Keep frames of one size/orientation/spacing; refuse real mixtures."""
     # Scout/localizer images sometimes share the series: never part of the stack.
     localizers = [fr for fr in frames if "LOCALIZER" in fr.header.image_type]
@@ -210,7 +179,7 @@ def _consistent_frames(frames: list[_Frame], warnings: list[str]) -> list[_Frame
         frames = [fr for fr in frames if "LOCALIZER" not in fr.header.image_type]
         warnings.append(f"ignored {len(localizers)} localizer image(s) in the series")
 
-    groups: dict[tuple, list[_Frame]] = {}
+    groups: dict[tuple, list[Frame]] = {}
     for fr in frames:
         key = (fr.header.rows, fr.header.cols)
         # Orientation: compare with a tolerance, not exact equality of strings.
@@ -241,7 +210,7 @@ def _consistent_frames(frames: list[_Frame], warnings: list[str]) -> list[_Frame
     return frames
 
 
-def _plan(frames: list[_Frame], irregular: str, n_corrupt: int) -> _Plan:
+def _plan(frames: list[Frame], irregular: str, n_corrupt: int) -> _Plan:
     """Order frames, group duplicates and decide the output grid."""
     warnings: list[str] = []
     iop = frames[0].orientation
@@ -251,13 +220,13 @@ def _plan(frames: list[_Frame], irregular: str, n_corrupt: int) -> _Plan:
         fr.depth = float(fr.position @ normal)
     frames = sorted(frames, key=lambda fr: fr.depth)
 
-    slots: list[list[_Frame]] = []
+    slots: list[list[Frame]] = []
     for fr in frames:
         if slots and fr.depth - slots[-1][0].depth < DUPLICATE_TOL_MM:
             if np.linalg.norm(fr.position - slots[-1][0].position) > 10 * DUPLICATE_TOL_MM:
                 raise GeometryError(
-                    f"two slices lie in the same plane at {_fmt_xyz(fr.position)} and "
-                    f"{_fmt_xyz(slots[-1][0].position)} but are shifted in-plane; not one volume"
+                    f"two slices lie in the same plane at {fmt_xyz(fr.position)} and "
+                    f"{fmt_xyz(slots[-1][0].position)} but are shifted in-plane; not one volume"
                 )
             slots[-1].append(fr)
         else:
@@ -283,7 +252,7 @@ def _plan(frames: list[_Frame], irregular: str, n_corrupt: int) -> _Plan:
     worst = int(np.argmax(residual))
     if residual[worst] > LINE_TOL_PIXELS * min(ps):
         raise GeometryError(
-            f"slice positions do not lie on a line: the slice at {_fmt_xyz(pos[worst])} is "
+            f"slice positions do not lie on a line: the slice at {fmt_xyz(pos[worst])} is "
             f"{residual[worst]:.3g} mm off; the series cannot be one regular volume"
         )
 
@@ -293,7 +262,7 @@ def _plan(frames: list[_Frame], irregular: str, n_corrupt: int) -> _Plan:
         for b in bad[:3]:
             kind = "gap" if steps[b] > median else "short step"
             pieces.append(f"{kind} of {steps[b]:.4g} mm between slices at "
-                          f"{_fmt_xyz(pos[b])} and {_fmt_xyz(pos[b + 1])}")
+                          f"{fmt_xyz(pos[b])} and {fmt_xyz(pos[b + 1])}")
         if len(bad) > 3:
             pieces.append(f"and {len(bad) - 3} more")
         desc = "; ".join(pieces)
@@ -346,227 +315,6 @@ def _plan(frames: list[_Frame], irregular: str, n_corrupt: int) -> _Plan:
     affine[:3, 3] = pos[0]
     positions = pos[0] + np.arange(n_out)[:, None] * step
     return _Plan(slots, targets, affine, positions, warnings, tilt, resampled)
-
-
-# ---------------------------------------------------------------------------
-# Pixels
-# ---------------------------------------------------------------------------
-class _Decoder:
-    """Decode frames on demand, reading each multi-frame file's pixels once."""
-
-    def __init__(self):
-        self._multi: dict[Path, object] = {}
-
-    def raw(self, fr: _Frame) -> np.ndarray:
-        h = fr.header
-        if fr.frame is None:
-            try:
-                arr = _read_native(h)
-            except MemoryError:
-                raise ResourceError(f"not enough memory to decode {h.path}") from None
-            except Exception:  # noqa: BLE001 - cut short or unreadable
-                raise _CorruptFile(h.path) from None
-            if arr is not None:  # the common case, without importing pydicom (0.12 s)
-                if arr.shape != (h.rows, h.cols):
-                    raise _CorruptFile(h.path)
-                return arr
-        import pydicom
-        from pydicom.pixels import pixel_array
-        from pydicom.uid import UID
-
-        try:
-            arr = None
-            if fr.frame is None and h.transfer_syntax and not UID(h.transfer_syntax).is_deflated:
-                try:
-                    # Reads only the pixel module and Pixel Data: the fastest path.
-                    arr = pixel_array(h.path)
-                except MemoryError:
-                    raise
-                except Exception:  # noqa: BLE001 - e.g. a mislabelled VR: parse fully below
-                    arr = None
-            if fr.frame is None and arr is None:
-                # Deflated, preamble-less or odd files: a dataset parse copes with more.
-                ds = pydicom.dcmread(h.path, force=True, specific_tags=PIXEL_TAGS)
-                _ensure_transfer_syntax(ds)
-                arr = ds.pixel_array
-            elif fr.frame is not None:
-                ds = self._multi.get(h.path)
-                if ds is None:
-                    ds = pydicom.dcmread(h.path, force=True, specific_tags=PIXEL_TAGS)
-                    _ensure_transfer_syntax(ds)
-                    self._multi = {h.path: ds}  # one multi-frame file in memory at a time
-                arr = pixel_array(ds, index=fr.frame)
-        except MemoryError:
-            raise ResourceError(f"not enough memory to decode {h.path}") from None
-        except Exception:  # noqa: BLE001 - any decoder failure means a corrupt file
-            raise _CorruptFile(h.path) from None
-        if arr.shape != (h.rows, h.cols):
-            raise _CorruptFile(h.path)
-        return arr
-
-
-_NATIVE_LE = ("1.2.840.10008.1.2", "1.2.840.10008.1.2.1")
-
-
-def _read_native(h: SliceHeader) -> np.ndarray | None:
-    """Uncompressed little-endian greyscale pixels read straight from the file.
-
-    Five to ten times faster than pydicom's decoder because the header is not
-    parsed a second time; masks unused high bits and sign-extends exactly as
-    pydicom does. None when the file is not that simple case.
-    """
-    ba, bs = h.bits_allocated, h.bits_stored or h.bits_allocated
-    if (h.transfer_syntax not in _NATIVE_LE or h.pixel_offset is None or h.samples_per_pixel != 1
-            or ba not in (8, 16, 32) or not h.rows or not h.cols or not 0 < bs <= ba):
-        return None
-    count = h.rows * h.cols
-    if h.pixel_length is None or h.pixel_length < count * ba // 8:
-        return None
-    dt = np.dtype(f"<{'i' if h.pixel_representation else 'u'}{ba // 8}")
-    arr = np.fromfile(h.path, dtype=dt, count=count, offset=h.pixel_offset)
-    if arr.size < count:
-        raise ValueError("pixel data cut short")
-    arr = arr.reshape(h.rows, h.cols).astype(dt.newbyteorder("="), copy=False)
-    if bs < ba:
-        if h.pixel_representation:
-            shift = ba - bs
-            arr = (arr << shift) >> shift  # arithmetic shift: sign-extends bit bs-1
-        else:
-            arr &= (1 << bs) - 1
-    return arr
-
-
-def _ensure_transfer_syntax(ds) -> None:
-    """Preamble-less files have no file meta: record what pydicom detected."""
-    from pydicom.dataset import FileMetaDataset
-
-    meta = getattr(ds, "file_meta", None)
-    if meta is not None and meta.get("TransferSyntaxUID"):
-        return
-    implicit, little = getattr(ds, "original_encoding", (True, True))
-    if meta is None:
-        ds.file_meta = meta = FileMetaDataset()
-    meta.TransferSyntaxUID = _IMPLICIT_LE if implicit else (_EXPLICIT_LE if little else _EXPLICIT_BE)
-
-
-def _check_pixels(header: SliceHeader) -> None:
-    if header.samples_per_pixel != 1:
-        raise InputFormatError(
-            f"{header.path} is a colour image ({header.samples_per_pixel} samples per pixel); "
-            "only greyscale series can be meshed"
-        )
-    if header.has_modality_lut and header.slope == 1.0 and header.intercept == 0.0:
-        raise InputFormatError(
-            f"{header.path} maps values with a Modality LUT table, which is not supported"
-        )
-
-
-#: The native little-endian syntaxes plus explicit VR big endian: no pydicom needed to know.
-_UNCOMPRESSED = frozenset(_NATIVE_LE) | {"1.2.840.10008.1.2.2"}
-
-
-def _is_truncated(h: SliceHeader) -> bool:
-    """Uncompressed pixel data longer than the whole file: certainly cut short."""
-    if h.transfer_syntax and h.transfer_syntax not in _UNCOMPRESSED:
-        from pydicom.uid import UID
-
-        ts = UID(h.transfer_syntax)
-        if not ts.is_transfer_syntax or ts.is_compressed or ts.is_deflated:
-            return False  # unknown syntax: the decoder decides (and skips the file if it fails)
-    if not (h.rows and h.cols and h.bits_allocated):
-        return True
-    need = h.rows * h.cols * h.n_frames * h.samples_per_pixel * h.bits_allocated // 8
-    start = h.pixel_offset if h.pixel_offset is not None else 0
-    return h.file_size < start + need
-
-
-def _integer_rescale(frames: list[_Frame]) -> bool:
-    return all(float(f.slope).is_integer() and float(f.intercept).is_integer() for f in frames)
-
-
-def _fill(plan: _Plan, decoder: _Decoder, shape_rc: tuple[int, int], as_int: bool):
-    """Allocate the output once and fill it slice by slice (streaming)."""
-    rows, cols = shape_rc
-    dtype = np.int16 if as_int else np.float32
-    # Fortran order: slice k is one contiguous block, so writing a transposed
-    # (rows, cols) image is a plain copy (2x faster than C order), as nibabel.
-    try:
-        out = np.empty((cols, rows, len(plan.targets)), dtype=dtype, order="F")
-    except MemoryError:
-        gb = cols * rows * len(plan.targets) * np.dtype(dtype).itemsize / 1e9
-        raise ResourceError(
-            f"not enough memory for a {cols}x{rows}x{len(plan.targets)} volume ({gb:.1f} GB)"
-        ) from None
-    cache: dict[int, np.ndarray] = {}
-    dup_ignored: list[str] = []
-    lo, hi = np.inf, -np.inf
-
-    def real(fr: _Frame) -> np.ndarray:
-        raw = decoder.raw(fr)
-        if as_int:
-            return raw.astype(np.int32) * int(fr.slope) + int(fr.intercept)
-        return (raw.astype(np.float64) * fr.slope + fr.intercept).astype(np.float32)
-
-    def slot(s: int) -> np.ndarray:
-        if s not in cache:
-            frames = plan.slots[s]
-            img = real(frames[0])
-            for other in frames[1:]:
-                if not np.array_equal(real(other), img):
-                    raise GeometryError(
-                        f"two different images at the same position {_fmt_xyz(frames[0].position)}; "
-                        "the series may hold several echoes, phases or acquisitions - "
-                        "split it or pick one series"
-                    )
-                dup_ignored.append(_fmt_xyz(frames[0].position))
-            for old in [k for k in cache if k < s - 1]:
-                del cache[old]
-            cache[s] = img
-        return cache[s]
-
-    for t, (a, b, w) in enumerate(plan.targets):
-        fr = plan.slots[a][0]
-        if as_int and w == 0 and len(plan.slots[a]) == 1 and int(fr.slope) == 1:
-            raw = decoder.raw(fr)
-            got = _direct_int16(raw, fr, out[:, :, t])
-            if got is not None:
-                lo, hi = min(lo, got[0]), max(hi, got[1])
-                continue
-            img = raw.astype(np.int32) + int(fr.intercept)  # as real() does, without decoding again
-        else:
-            img = slot(a)
-        if w > 0:
-            img = (1.0 - w) * img.astype(np.float32) + w * slot(b).astype(np.float32)
-            if as_int:
-                img = np.rint(img)
-        lo, hi = min(lo, float(img.min())), max(hi, float(img.max()))
-        if as_int and (lo < -32768 or hi > 32767):
-            # The stored bit range did not promise int16: switch to float32 once.
-            out = out.astype(np.float32, order="F")
-            as_int, dtype = False, np.float32
-        out[:, :, t] = img.T
-    if dup_ignored:
-        shown = ", ".join(dup_ignored[:3]) + (f" and {len(dup_ignored) - 3} more" if len(dup_ignored) > 3 else "")
-        plan.warnings.append(f"ignored {len(dup_ignored)} duplicate slice(s) with identical pixels at {shown}")
-    return out, (lo, hi)
-
-
-def _direct_int16(raw: np.ndarray, fr: _Frame, dst: np.ndarray):
-    """Write ``raw * slope + intercept`` straight into the int16 slice ``dst``.
-
-    The common CT case (integer rescale, slope 1, stored range that lands
-    in int16): one pass, computed in int32 by the ufunc's own small buffers,
-    instead of a full int32 image plus a copy. Returns the slice's value
-    range, or None (nothing written) when the fast case does not apply.
-    """
-    if raw.dtype.kind not in "iu" or raw.dtype.itemsize > 2 or dst.dtype != np.int16:
-        return None
-    inter = int(fr.intercept)
-    lo, hi = int(raw.min()) + inter, int(raw.max()) + inter
-    if lo < -32768 or hi > 32767:
-        return None
-    np.add(raw, np.int32(inter), out=dst.T, dtype=np.int32, casting="unsafe")
-    return float(lo), float(hi)
 
 
 # ---------------------------------------------------------------------------
@@ -668,9 +416,9 @@ def load_dicom(
         chosen, warnings = _select_series(scan, path, series_uid)
         headers = chosen.headers
         for h in headers:
-            _check_pixels(h)
+            check_pixels(h)
 
-        frames: list[_Frame] = []
+        frames: list[Frame] = []
         n_no_geometry = 0
         for h in headers:
             got = _frames_of(h)
@@ -685,9 +433,9 @@ def load_dicom(
             warnings.append(f"ignored {n_no_geometry} image(s) without position/orientation")
         frames = _consistent_frames(frames, warnings)
 
-        bad = {h.path for h in headers if _is_truncated(h)}
-        decoder = _Decoder()
-        as_int = _integer_rescale(frames)
+        bad = {h.path for h in headers if is_truncated(h)}
+        decoder = Decoder()
+        as_int = integer_rescale(frames)
         while True:
             usable = [fr for fr in frames if fr.header.path not in bad]
             if not usable:
@@ -697,9 +445,9 @@ def load_dicom(
             check_memory((usable[0].header.cols, usable[0].header.rows, len(plan.targets)),
                          2 if as_int else 4, "the DICOM series")
             try:
-                data, (lo, hi) = _fill(plan, decoder, (usable[0].header.rows, usable[0].header.cols), as_int)
+                data, (lo, hi) = fill_volume(plan, decoder, (usable[0].header.rows, usable[0].header.cols), as_int)
                 break
-            except _CorruptFile as exc:
+            except CorruptFile as exc:
                 bad.add(exc.path)  # re-plan without it: an end slice drops, a middle one is a gap
 
     if not chosen.has_uid:
@@ -723,7 +471,7 @@ def _meta(chosen, scan, plan, frames, data, warnings, n_corrupt) -> dict:
         src = plan.slots[a][0]
         sop.append(src.header.sop_instance_uid if w == 0 else None)
         frame_numbers.append(None if (w or src.frame is None) else src.frame + 1)
-    syntaxes = sorted({f.header.transfer_syntax or _IMPLICIT_LE for f in frames})
+    syntaxes = sorted({f.header.transfer_syntax or IMPLICIT_LE for f in frames})
     meta = {
         "source": "dicom",
         "modality": chosen.modality,
