@@ -522,6 +522,58 @@ def test_concurrent_calls_from_threads():
         np.testing.assert_array_equal(f, ref_f)
 
 
+def test_mesh_does_not_depend_on_the_thread_count():
+    """Slabs are dealt round-robin to the threads; every count gives the very same mesh."""
+    from mcube import native
+
+    ct = ct_like((120, 100, 100), seed=2)  # above the single-thread threshold
+    ref = None
+    try:
+        for n in (1, 2, 3, 7):
+            native.set_threads(n)
+            v, f = marching_cubes_fast(ct, 299.5, pad=-1024)
+            if ref is None:
+                ref = (v, f)
+                assert len(f) > 10_000
+                continue
+            np.testing.assert_array_equal(v, ref[0])
+            np.testing.assert_array_equal(f, ref[1])
+    finally:
+        native.set_threads(None)
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.int16, np.float32, np.float64])
+@pytest.mark.parametrize("below", [False, True])
+def test_scan_kernel_matches_numpy(dtype, below):
+    """Pass 1 (bit-packed inside states and crossings per row) against a NumPy reference,
+    with rows of 1, 63, 64, 65 and 130 points, windows and the virtual pad (inside and outside)."""
+    from mcube.stages import mc_engine as E
+
+    rng = np.random.default_rng(3)
+    for n2 in (1, 63, 64, 65, 130):
+        a = rng.integers(0, 200, (5, 4, n2)).astype(dtype)
+        for window, pad in [((slice(None),) * 3, None), ((slice(1, 4), slice(0, 3), slice(0, n2)), 7),
+                            ((slice(0, 5), slice(1, 4), slice(0, n2)), 190)]:  # fmt: skip
+            thr = E._native_threshold(a.dtype, 99.5, below)
+            starts, sizes = E._window(window, a.shape)
+            geo, padv = E._geometry(a, starts, sizes, pad)
+            b = int(geo[6])
+            inside = (a[window] < thr) if below else (a[window] > thr)
+            pad_inside = pad is not None and ((pad < 99.5) if below else (pad > 99.5))
+            if b:
+                inside = np.pad(inside, 1, constant_values=pad_inside)
+            n0, n1, m = inside.shape
+            words = (m + 63) // 64
+            bits = np.empty((n0, n1, words), np.uint64)
+            n_r = np.empty((n0, n1), np.int32)
+            E._scan(a, E._DTYPE_CODES[a.dtype], geo, padv, thr, below, pad_inside, 0, 1, bits, n_r)
+            packed = np.packbits(inside, axis=2, bitorder="little")
+            want = np.zeros((n0, n1, words * 8), np.uint8)
+            want[..., : packed.shape[2]] = packed
+            np.testing.assert_array_equal(bits, want.view("<u8").astype(np.uint64), err_msg=f"{n2} {window} {pad}")
+            np.testing.assert_array_equal(n_r, np.count_nonzero(np.diff(inside, axis=2), axis=2))
+
+
 # --------------------------------------------------------------------------
 # Lean extraction: windows, virtual padding, in-kernel mapping, dtypes
 # --------------------------------------------------------------------------
@@ -606,45 +658,50 @@ def test_kernel_dtype_is_exact_and_narrow():
         np.testing.assert_allclose(got[0], ref[0], rtol=0, atol=1e-9)
 
 
-def test_cold_cache_is_announced_once(monkeypatch, caplog):
-    import logging
+def test_first_call_compiles_nothing_and_logs_nothing():
+    """The kernels are prebuilt C: a fresh process extracts at once and says nothing about compiling."""
+    import subprocess
+    import sys
+    import time
 
-    from mcube.stages import mc_engine
-
-    a = (_field("C", np.float32, shape=(8, 8, 8)) > 0).astype(np.uint8)
-    monkeypatch.setattr(mc_engine, "_CACHE_CHECKED", False)
-    monkeypatch.setattr(mc_engine, "_interactive", lambda: True)  # said on a terminal (debug-level otherwise)
-    monkeypatch.setattr(mc_engine._fill._cache._cache_file, "_load_index", lambda: {})
-    with caplog.at_level(logging.INFO, logger="mcube"):
-        marching_cubes_fast(a, 0.5)
-        marching_cubes_fast(a, 0.5)
-    assert [r.getMessage() for r in caplog.records].count(
-        "compiling mcube's kernels once (a minute or more on a first run; cached afterwards)") == 1
-    # A warm cache (the real index) says nothing.
-    monkeypatch.setattr(mc_engine, "_CACHE_CHECKED", False)
-    monkeypatch.undo()
-    caplog.clear()
-    monkeypatch.setattr(mc_engine, "_CACHE_CHECKED", False)
-    with caplog.at_level(logging.INFO, logger="mcube"):
-        marching_cubes_fast(a, 0.5)
-    assert not [r for r in caplog.records if "compiling" in r.getMessage()]
+    code = (
+        "import time, numpy as np; t = time.perf_counter()\n"
+        "from mcube.stages.mc_engine import marching_cubes_fast\n"
+        "a = np.zeros((3, 3, 3), np.uint8); a[1, 1, 1] = 1\n"
+        "v, f = marching_cubes_fast(a, 0.5)\n"
+        "print(len(f), time.perf_counter() - t)\n"
+    )
+    src = str(Path(__file__).resolve().parents[1] / "src")
+    env = {**__import__("os").environ, "PYTHONPATH": src}
+    t0 = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
+    assert out.returncode == 0, out.stderr
+    n_faces, seconds = out.stdout.split()
+    assert int(n_faces) == 8 and float(seconds) < 5.0, out.stdout
+    assert "compil" not in out.stderr.lower()
+    assert time.perf_counter() - t0 < 30.0
 
 
-def test_tables_cache_matches_a_fresh_build_and_survives_damage(tmp_path, monkeypatch):
+def test_committed_tables_match_a_fresh_build():
+    """mc_resolved.py (generated by ``python -m mcube.stages.mc_tables``) holds exactly
+    what build_tables() makes, and loading them writes nothing next to the package."""
     fresh = mc_tables.build_tables()
-    path = tmp_path / "tables.npz"
-    monkeypatch.setattr(mc_tables, "_cache_path", lambda: path)
-    for state in ("absent", "written", "damaged"):
-        if state == "damaged":
-            path.write_bytes(b"not an npz")
+    pkg = Path(mc_tables.__file__).parent
+    before = {p: p.stat().st_mtime_ns for p in pkg.rglob("*") if p.suffix != ".pyc"}
+    mc_tables.resolved_tables.cache_clear()
+    try:
+        got = mc_tables.resolved_tables()
+    finally:
         mc_tables.resolved_tables.cache_clear()
-        try:
-            got = mc_tables.resolved_tables()
-        finally:
-            mc_tables.resolved_tables.cache_clear()
-        assert path.is_file(), state
-        for name, x, y in zip(fresh._fields, got, fresh):
-            assert x.dtype == y.dtype and np.array_equal(x, y), (state, name)
+    for name, x, y in zip(fresh._fields, got, fresh):
+        assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y), name
+    # The generator's text decodes to the same arrays (a rewritten file would be equivalent).
+    ns: dict = {}
+    exec(mc_tables.resolved_source(fresh), ns)  # noqa: S102 - our own generated source
+    for name in fresh._fields:
+        assert np.array_equal(mc_tables._unpack(*ns["TABLES"][name]), getattr(fresh, name)), name
+    after = {p: p.stat().st_mtime_ns for p in pkg.rglob("*") if p.suffix != ".pyc"}
+    assert after == before
 
 
 @pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="needs fork")

@@ -145,7 +145,7 @@ def extract_surface(
     label : int, optional
         For label maps: extract the surface of ``data == label`` at 0.5.
     engine : {"fast", "skimage"}
-        Marching-cubes implementation (same guarantees): mcube's numba
+        Marching-cubes implementation (same guarantees): mcube's C
         kernels (default; edge-manifold without merging) or scikit-image's
         Lewiner marching cubes.
 

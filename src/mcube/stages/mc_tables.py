@@ -24,7 +24,7 @@ Journal of Graphics Tools 8(2):1-15, 2003.
 
 :func:`resolved_tables` flattens Lewiner's "big switch" (which tiling to use
 for a cube given the outcome of its face and interior tests) into plain
-arrays, so the numba kernel in :mod:`mcube.stages.mc_engine` needs no
+arrays, so the C kernels behind :mod:`mcube.stages.mc_engine` need no
 per-case code: a cube index and the bits of its face tests select an entry,
 and an entry names one tiling, or two tilings and the interior test that
 chooses between them.
@@ -39,6 +39,7 @@ inside the cube used by some tilings.
 from __future__ import annotations
 
 import base64
+import zlib
 from functools import lru_cache
 from typing import NamedTuple
 
@@ -915,49 +916,46 @@ def _loop_tiling(c: int, saddles: dict[int, bool]) -> list[int]:
 
 @lru_cache(maxsize=1)
 def resolved_tables() -> ResolvedTables:
-    """The flat tables the marching-cubes kernel reads.
+    """The flat tables the marching-cubes kernels read.
 
-    Building them takes 0.12-0.2 s of pure Python, paid on every start; so
-    they are kept in ``__pycache__`` next to this file (as numba keeps its
-    kernels), keyed by a hash of this file, and rebuilt when the file
-    changes, the cache is unreadable or the folder is not writable.
+    Building them (:func:`build_tables`) takes 0.15-0.3 s of pure Python, too
+    much for every start, so they are generated once into the committed
+    module :mod:`mcube.stages.mc_resolved` (``python -m
+    mcube.stages.mc_tables`` rewrites it; a test checks that it equals a
+    fresh build) and only decoded here.
     """
-    path = _cache_path()
-    if path is not None:
-        try:
-            with np.load(path) as z:
-                return ResolvedTables(**{k: z[k] for k in ResolvedTables._fields})
-        except (OSError, KeyError, ValueError):
-            pass  # absent or damaged: rebuild (and try to rewrite) below
-    tables = build_tables()
-    if path is not None:
-        try:
-            import io
+    from . import mc_resolved
 
-            from ..io.atomic import atomic_write_bytes
-
-            buf = io.BytesIO()
-            np.savez(buf, **tables._asdict())
-            atomic_write_bytes(path, buf.getvalue())
-        except Exception:  # noqa: BLE001 - a read-only install just rebuilds each time
-            pass
-    return tables
+    return ResolvedTables(**{name: _unpack(*mc_resolved.TABLES[name]) for name in ResolvedTables._fields})
 
 
-def _cache_path():
-    import hashlib
-    from pathlib import Path
+def _unpack(dtype: str, shape: tuple, text: str) -> np.ndarray:
+    raw = zlib.decompress(base64.decodebytes(text.encode("ascii")))
+    return np.frombuffer(raw, dtype=np.dtype(dtype)).reshape(shape).copy()
 
-    here = Path(__file__)
-    try:
-        digest = hashlib.sha1(here.read_bytes()).hexdigest()[:16]
-    except OSError:
-        return None
-    return here.parent / "__pycache__" / f"mc_tables.{digest}.npz"
+
+def resolved_source(tables: ResolvedTables) -> str:
+    """The text of :mod:`mcube.stages.mc_resolved` holding ``tables``."""
+    lines = [
+        '"""The resolved MC33 tables (:class:`mcube.stages.mc_tables.ResolvedTables`), generated.',
+        "",
+        "Written by ``python -m mcube.stages.mc_tables`` from the tables in that module;",
+        "do not edit. Each entry is (dtype, shape, zlib-compressed base64 bytes).",
+        '"""',
+        "# fmt: off",
+        "TABLES = {",
+    ]
+    for name in ResolvedTables._fields:
+        a = np.ascontiguousarray(getattr(tables, name))
+        text = base64.encodebytes(zlib.compress(a.tobytes(), 9)).decode("ascii")
+        lines.append(f'    "{name}": ("{a.dtype.str}", {tuple(a.shape)!r}, """')
+        lines.append(text + '"""),')
+    lines += ["}", "# fmt: on", ""]
+    return "\n".join(lines)
 
 
 def build_tables() -> ResolvedTables:
-    """Build the flat tables from Lewiner's (~0.15 s; see :func:`resolved_tables`)."""
+    """Build the flat tables from Lewiner's (see :func:`resolved_tables`)."""
     names = [k for k, v in globals().items() if k.isupper() and isinstance(v, tuple) and len(v) == 2]
     t = {k: _decode(globals()[k]) for k in names}
     cases = t["CASES"]
@@ -1023,3 +1021,9 @@ def build_tables() -> ResolvedTables:
         tris=np.array(tris, dtype=np.int8).reshape(-1, 3),
         splits=np.array(splits, dtype=np.int8).reshape(-1, 4),
     )
+
+
+if __name__ == "__main__":  # regenerate mc_resolved.py next to this file
+    from pathlib import Path
+
+    Path(__file__).with_name("mc_resolved.py").write_text(resolved_source(build_tables()), encoding="utf-8")
