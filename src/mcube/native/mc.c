@@ -161,9 +161,13 @@ static inline int bit(const u64 *row, i64 r) { return (int)((row[r >> 6] >> (r &
     static void NAME(const T *row, i64 n, T thr, int below, u64 *out, i64 n_words)                 \
     {                                                                                              \
         for (i64 w = 0; w < n_words; w++) {                                                        \
-            const T *x = row + 64 * w;                                                             \
             i64 m = n - 64 * w;                                                                    \
             u64 word = 0;                                                                          \
+            if (m <= 0) { /* words beyond the row (room for the pad) */                            \
+                out[w] = 0;                                                                        \
+                continue;                                                                          \
+            }                                                                                      \
+            const T *x = row + 64 * w;                                                             \
             if (m >= 64 && GATHER_BYTES) {                                                         \
                 u8 tmp[64];                                                                        \
                 u64 t8[8];                                                                         \
