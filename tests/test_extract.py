@@ -106,7 +106,9 @@ def test_float_ties_are_moved_off_the_data():
     data[3:7, 3:7, 3:7] = 1.0
     data[5, 5, 5] = 0.5
     lvl = tie_free_level(data, 0.5, "above")
-    assert lvl < 0.5 and np.float32(lvl) == lvl and not np.any(data == np.float32(lvl)) and 0.5 - lvl < 1e-7
+    # a thousandth of the value step across the surface (here 0.5-1): crossings near the tie voxel
+    # stay distinct at float32 precision, the surface moves by 1e-3 voxel at most
+    assert np.float32(lvl) == lvl and not np.any(data == np.float32(lvl)) and 1e-5 < 0.5 - lvl <= 1.001e-3
     mesh = extract_surface(Volume(data, np.eye(4), kind="probability"))
     _closed_manifold(mesh)
     from mcube.mesh.topology import degenerate_faces
@@ -153,6 +155,46 @@ def test_iso_outside_range_message():
     data = np.linspace(-1024, 250, 1000).reshape(10, 10, 10).astype(np.int16)
     with pytest.raises(EmptyResultError, match=r"no surface at iso 300 .*values span -1024…250"):
         extract_surface(Volume(data, np.eye(4)), 300)
+
+
+def test_iso_below_every_value_is_refused_like_one_above():
+    """issue #18.3: an iso below the data is not the box of the whole scan."""
+    data = np.linspace(-1024, 250, 1000).reshape(10, 10, 10).astype(np.int16)
+    with pytest.raises(EmptyResultError, match=r"iso -3000 is below every value .*-1024…250.*box of the whole scan"):
+        extract_surface(Volume(data, np.eye(4)), -3000)
+    with pytest.raises(EmptyResultError, match=r"iso 500 is above every value"):
+        extract_surface(Volume(data, np.eye(4)), 500, inside="below")
+
+
+@pytest.mark.parametrize("fmt", [".stl", ".ply", ".obj", ".3mf", ".glb"])
+def test_distance_field_with_exact_zeros_reads_back_as_reported(tmp_path, fmt):
+    """issue #18.2: a sphere SDF with many exact zeros. The verdict in the report is the written file's as any
+    reader sees it (coincident vertices merged): no two vertices at one position, no degenerate face."""
+    import json
+
+    from mcube.cli import main
+    from mcube.io.mesh_read import read_mesh
+    from mcube.mesh.check import check_mesh
+    from mcube.mesh.topology import degenerate_faces
+
+    i, j, k = np.indices((64, 64, 64))
+    sdf = (np.sqrt((i - 32.0) ** 2 + (j - 32.0) ** 2 + (k - 32.0) ** 2) - 20).astype(np.float32)
+    assert np.count_nonzero(sdf == 0) >= 30
+    np.save(tmp_path / "sdf.npy", sdf)
+    for extra in ([], ["--raw"]):
+        out = tmp_path / f"s{len(extra)}{fmt}"
+        with pytest.raises(SystemExit) as exc:
+            main(["extract", str(tmp_path / "sdf.npy"), "--spacing", "1,1,1", "--preset", "sdf", "-o", str(out), *extra])
+        assert exc.value.code == 0
+        rep = json.loads(out.with_suffix(".json").read_text())
+        back = read_mesh(out)
+        back = back[0] if isinstance(back, list) else back
+        v = back.vertices.astype(np.float32)  # what a float32 reader holds
+        assert len(np.unique(v, axis=0)) == len(np.unique(back.faces))  # no two vertices at one position
+        assert not degenerate_faces(v.astype(np.float64), back.faces).any()
+        got = check_mesh(back)
+        assert rep["print_ready"] and got.print_ready, (rep["problems"], got.problems)
+        assert back.n_faces == rep["faces"]
 
 
 def test_intensity_needs_iso():

@@ -246,8 +246,9 @@ def finish_mesh(raw: Mesh, stages: list[dict], opts: ExtractOptions, *, target: 
         from .mesh.normals import mesh_normals
 
         mesh.normals = mesh_normals(mesh)
+    mesh, rounding_matters = as_written(mesh)
     t0 = time.perf_counter()
-    if chk is None:  # the guarded stages did not run: validate here
+    if chk is None or rounding_matters:  # the guarded stages did not run, or checked other coordinates
         step("checking print-readiness")
         chk = check_mesh(mesh)
     else:
@@ -278,6 +279,30 @@ def finish_mesh(raw: Mesh, stages: list[dict], opts: ExtractOptions, *, target: 
     if shown is not None or target.name is not None:
         rep = {"label": shown, "name": target.name, **rep}
     return Result(mesh=mesh, report=rep, raw=raw)
+
+
+def as_written(mesh: Mesh) -> tuple[Mesh, bool]:
+    """``mesh`` with its positions rounded to float32, as every mesh file stores them; and whether
+    the rounding made two vertices coincide or a face degenerate.
+
+    The report's verdict is then the written file's, as any reader sees it
+    (readers merge coincident vertices). Text formats write float32 values
+    with all their digits, so they read back the same.
+    """
+    from .mesh.topology import degenerate_faces
+
+    v32 = mesh.vertices.astype(np.float32).astype(np.float64)
+    if np.array_equal(v32, mesh.vertices):
+        return mesh, False
+    rounded = mesh.copy_with(vertices=v32)
+    f = mesh.faces
+    if f.size == 0:
+        return rounded, False
+    worse = np.count_nonzero(degenerate_faces(v32, f)) > np.count_nonzero(degenerate_faces(mesh.vertices, f))
+    if not worse:
+        used = np.unique(f)
+        worse = len(np.unique(v32[used], axis=0)) < len(np.unique(mesh.vertices[used], axis=0))
+    return rounded, bool(worse)
 
 
 def _volume_stages(vol: Volume, iso, inside, label, opts):

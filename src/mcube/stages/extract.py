@@ -48,22 +48,42 @@ def resolve_iso(volume: Volume, iso: float | None, inside: Inside | None) -> tup
 def tie_free_level(data: np.ndarray, iso: float, inside: Inside) -> float:
     """The level actually extracted: ``iso`` moved off any exact voxel value.
 
-    Integer data, integral iso: half a step toward the outside, so "inside"
-    includes the voxels equal to iso. Float data containing the exact value:
-    the next representable value of the data's dtype toward the outside that
-    no voxel holds (the marching cubes kernels compare in that dtype, so a
-    midpoint would round back onto the tie).
+    A voxel exactly at the level puts the crossing of every edge it shares
+    with an outside voxel on the voxel itself: several vertices at one
+    position, which any reader that merges coincident vertices turns into
+    degenerate faces and non-manifold edges (FIELD-NOTES, "Ties break
+    meshes"). So the level moves toward the outside, so that "inside"
+    includes the voxels equal to iso:
+
+    * integer data, integral iso: half a step (``> 299.5`` for ``>= 300``);
+    * float data holding the exact value (distance fields with exact zeros,
+      probability maps with exact 0.5s): by a thousandth of the typical
+      value step across the surface, so the crossings near a tie voxel stay
+      a thousandth of a voxel apart - distinct at the float32 precision of
+      every mesh file - while the surface moves by a thousandth of a voxel.
     """
     toward_outside = -1.0 if inside == "above" else 1.0
     if np.issubdtype(data.dtype, np.integer) or data.dtype == bool:
         return iso + 0.5 * toward_outside if float(iso).is_integer() else iso
     ft = data.dtype.type
-    level = ft(iso)
-    if float(level) != iso and not np.any(data == level):
+    if not np.any(data == ft(iso)):
         return iso
-    while np.any(data == level):
+    step = _typical_step(data, iso)
+    level = ft(iso + toward_outside * 1e-3 * step)
+    while np.any(data == level):  # (a voxel at the shifted level too: nudge on)
         level = np.nextafter(level, ft(toward_outside * np.inf))
     return float(level)
+
+
+def _typical_step(data: np.ndarray, iso: float) -> float:
+    """Median absolute difference between neighbours along the first axis across ``iso``
+    (sampled on up to 16 slices of the last axis; 1.0 when nothing crosses)."""
+    k = np.unique(np.linspace(0, data.shape[2] - 1, min(16, data.shape[2])).astype(int))
+    sub = np.asarray(data[:, :, k], dtype=np.float64)
+    a, b = sub[:-1], sub[1:]
+    crossing = (a - iso) * (b - iso) <= 0
+    d = np.abs(b - a)[crossing & (a != b)]
+    return float(np.median(d)) if d.size else 1.0
 
 
 def _inside_mask(data: np.ndarray, level: float, inside: Inside) -> np.ndarray:
@@ -187,6 +207,8 @@ def extract_surface(
     # only for the error message.
     vout = data.min() if inside == "above" else data.max()
     level = tie_free_level(data, iso, inside)
+    if (vout > level) if inside == "above" else (vout < level):
+        _raise_everything_inside(data, iso, inside, vout)
     pad = _pad_value(data, vout, vout, level, inside)
     a = volume.affine
     mirrored = bool(np.linalg.det(a[:3, :3]) < 0)
@@ -231,6 +253,15 @@ def _raise_empty(volume: Volume, data: np.ndarray, iso: float, inside: Inside, v
         f"no surface at iso {iso:g} ({'inside above' if inside == 'above' else 'inside below'}); "
         f"values span {_fmt(vmin)}…{_fmt(vmax)}; {todo}"
     )
+
+
+def _raise_everything_inside(data: np.ndarray, iso: float, inside: Inside, vout) -> None:
+    """Every voxel inside: the "surface" would be the box of the scan, not an object."""
+    vmin, vmax = (vout, data.max()) if inside == "above" else (data.min(), vout)
+    where = "below" if inside == "above" else "above"
+    raise EmptyResultError(
+        f"iso {iso:g} is {where} every value (values span {_fmt(vmin)}…{_fmt(vmax)}): every voxel is inside and the "
+        "surface would be the box of the whole scan; pick an --iso inside that range")
 
 
 def _padded(crop: np.ndarray, pad) -> np.ndarray:
