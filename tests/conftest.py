@@ -9,25 +9,6 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
 
 
-def pytest_sessionstart(session):
-    """Compile (or load) mcube's numba kernels once, in this process, before any test.
-
-    On a fresh install every kernel is compiled on first use; many CLI tests
-    start several mcube processes at once, which would each compile the same
-    kernels concurrently (minutes of duplicated work on 2 cores, and a batch
-    test saw a worker fail during such a cold start). One default extraction
-    of the bundled phantom touches every kernel of the default pipeline.
-    """
-    from mcube.job import run_extract
-    from mcube.options import ExtractOptions
-    import tempfile
-
-    sample = REPO / "sample_data" / "ct_phantom.nii.gz"
-    if sample.exists():
-        with tempfile.TemporaryDirectory() as d:
-            run_extract(sample, Path(d) / "warm.stl", ExtractOptions.merged({"iso": 300}))
-
-
 def shared_path(*parts: str) -> Path:
     """Path under ../shared/data, skipping the test when it is not there."""
     p = SHARED_DATA.joinpath(*parts)

@@ -162,9 +162,9 @@ def test_sdf_from_npy(tmp_path):
 
 def test_extract_of_a_plain_ct_series_imports_neither_pydicom_nor_scipy_linalg(tmp_path):
     """The lean paths stay lean: an uncompressed CT series is read without
-    pydicom (0.12 s to import) and numba starts without probing BLAS through
-    scipy.linalg (0.2 s); a regression in either shows up here, not as a
-    slower benchmark nobody reruns."""
+    pydicom (0.12 s to import; mcube.io.dicom_header reads the common layout)
+    and nothing on the default path needs scipy.linalg (0.2 s); a regression
+    in either shows up here, not as a slower benchmark nobody reruns."""
     import dicom_factory as fac
 
     data = np.zeros((24, 24, 12), np.int16)
@@ -184,11 +184,11 @@ def test_extract_of_a_plain_ct_series_imports_neither_pydicom_nor_scipy_linalg(t
     assert res.stdout.strip().splitlines()[-1] == "[]"
 
 
-def test_entry_point_ends_fast_but_like_a_normal_exit(tmp_path):
-    """The console entry point skips only the interpreter's teardown: another
-    thread's work is finished and atexit handlers run before the process
-    ends, the extraction's idle pool does not keep it alive, and the exit
-    code is the command's."""
+def test_entry_point_ends_like_a_normal_exit(tmp_path):
+    """The console entry point exits through SystemExit and the interpreter's
+    own shutdown: another thread's work is finished and atexit handlers run,
+    idle thread pools (mcube's and a library's) do not keep the process
+    alive, and the exit code is the command's."""
     code = (
         "import atexit, sys, threading, time\n"
         f"marks = {str(tmp_path / 'marks')!r}\n"
