@@ -220,8 +220,8 @@ def test_decimate_open_and_nonmanifold_input_gets_no_worse(slabs, monkeypatch):
     assert "3 misoriented" in res.warnings[0]
 
 
-def test_topology_kernel_counts_match_mcube_topology():
-    """The one-pass kernel behind the input and output checks counts what mcube.mesh.topology counts."""
+def test_defect_counts_match_mcube_topology():
+    """The output check (and the input's, when needed) counts what mcube.mesh.topology counts."""
     m = DECIMATION_CASES["sphere"]()
     V, F = m.vertices, m.faces
     n = len(V)

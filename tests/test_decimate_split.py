@@ -18,6 +18,7 @@ from meshes import closed_manifold, sdf_mesh, vol
 from phantoms import rotation, torus_sdf
 from mcube.stages import decimate as dec
 from mcube.stages import decimate_split as split
+from mcube.stages.collapse import plane_quadrics
 from mcube.mesh.deviation import deviation_details
 
 
@@ -233,5 +234,4 @@ def test_band_quadrics_come_from_every_face_that_can_touch_the_band(bumpy_torus)
     sub = split._near_band(V, vmap, centroids)
     touching = np.flatnonzero((vmap[F] >= 0).any(axis=1))
     assert np.all(np.isin(touching, sub)) and np.all(np.diff(sub) > 0) and sub.size < 0.8 * F.shape[0]
-    kernel = dec._jit(dec._cluster_quadrics_kernel)
-    assert np.array_equal(kernel(V, F[sub], vmap, 50), kernel(V, F, vmap, 50))
+    assert np.array_equal(plane_quadrics(V, F[sub], vmap, 50), plane_quadrics(V, F, vmap, 50))

@@ -1,6 +1,6 @@
 """Decimation of a large mesh on several cores: slabs at once, then the seams between them.
 
-The collapse kernel of :mod:`mcube.stages.decimate` is serial by nature:
+The collapse kernel (:mod:`mcube.stages.collapse`) is serial by nature:
 every collapse changes what the next one sees. But a collapse only reads
 and writes the faces around its two ends, so collapses far apart do not
 interact. :func:`split_run` therefore
@@ -51,15 +51,28 @@ band with more to remove than it had.
 """
 from __future__ import annotations
 
+import ctypes
 import logging
 import math
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
+from numpy.ctypeslib import ndpointer
 
-from .._numba import njit, numba
+from ..native import F64, I64, U8, i64, kernel, parallel, threads
+from .collapse import MAX_SWEEPS, Collapse, _Defects, _Run, min_face_n2, plane_quadrics
 
 log = logging.getLogger("mcube")
+
+_U32 = ndpointer(dtype=np.uint32, flags="C_CONTIGUOUS")
+_dsp_centroid_sums = kernel("dsp_centroid_sums", [F64, i64, I64, i64, F64, I64, F64])
+_dsp_slab_labels = kernel("dsp_slab_labels", [F64, i64, F64, i64, I64])
+_dsp_vertex_slabs = kernel("dsp_vertex_slabs", [I64, i64, I64, _U32])
+_dsp_slab_sizes = kernel("dsp_slab_sizes", [_U32, i64, I64, i64, i64, I64])
+_dsp_slab = kernel("dsp_slab", [F64, i64, I64, i64, I64, _U32, i64, U8, F64, ctypes.c_int, I64, F64, I64, U8, F64],
+                   ctypes.c_int)
+_dsp_seam_count = kernel("dsp_seam_count", [I64, i64, U8], i64)
+_dsp_seam_fill = kernel("dsp_seam_fill", [I64, i64, U8, I64, I64, I64, I64])
+_dsp_band = kernel("dsp_band", [I64, i64, U8, i64, i64, U8, U8], ctypes.c_int)
 
 #: Slabs per decimation. Fixed, so the mesh is the same on any number of
 #: cores. Two, not more: each seam is a band decimated last, and on the
@@ -76,14 +89,12 @@ BAND_RINGS = 2
 
 
 def split_run(V0, F0, locked, target, agg, Q0, run_one, defects):
-    """A :class:`~mcube.stages.decimate._Run` of ``V0``/``F0`` to ``target`` faces, slab by slab.
+    """A :class:`~mcube.stages.collapse._Run` of ``V0``/``F0`` to ``target`` faces, slab by slab.
 
     ``run_one(V, F, locked, target, agg, Q0, min_n2)`` is the serial run
-    (:func:`mcube.stages.decimate._run`), ``defects(F, n)`` the input's
+    (:func:`mcube.stages.collapse._run`), ``defects(F, n)`` the input's
     topology counts; ``Q0`` is None or per-vertex quadrics.
     """
-    from .decimate import MAX_SWEEPS, Collapse, _Run, _cluster_quadrics_kernel, _jit, min_face_n2
-
     n0, m = V0.shape[0], F0.shape[0]
     min_n2 = min_face_n2(V0)
     lab, centroids = _face_slabs_and_centroids(V0, F0, REGIONS)
@@ -102,25 +113,24 @@ def split_run(V0, F0, locked, target, agg, Q0, run_one, defects):
         ids, Vr, Fr, lockr, Qr = _slab_kernel(V0, F0, lab, vmask, r, locked, Qin)
         return ids, Collapse(Vr, Fr, lockr, agg, Qr if Q0 is not None else None, min_n2, copy=False)
 
-    with ThreadPoolExecutor(max_workers=_workers(), thread_name_prefix="mcube-decimate") as pool:
-        slabs = list(pool.map(start, range(REGIONS)))
-        # The slabs sweep in step, with the same thresholds, so every part of
-        # the surface is reduced to the same error level as in one serial
-        # run; only the sweep that reaches the goal is shared out, in
-        # proportion to the faces each slab has left.
-        going = [True] * REGIONS
-        for it in range(MAX_SWEEPS):
-            alive = [c.alive for _, c in slabs]
-            total = sum(alive)
-            if total <= goal or not any(going):
-                break
-            stops = _shares(alive, total - goal)
-            todo = [r for r in range(REGIONS) if going[r]]
-            for r, more in zip(todo, pool.map(lambda r, it=it, stops=stops: slabs[r][1].sweep(it, stops[r]), todo)):
-                going[r] = more
-        counts = [c.counts for _, c in slabs]
-        # (finishing lets go of the collapse states)
-        runs = list(pool.map(lambda slab: (slab[0], slab[1].finish()), slabs))
+    slabs = _each(start, list(range(REGIONS)))
+    # The slabs sweep in step, with the same thresholds, so every part of
+    # the surface is reduced to the same error level as in one serial run;
+    # only the sweep that reaches the goal is shared out, in proportion to
+    # the faces each slab has left.
+    going = [True] * REGIONS
+    for it in range(MAX_SWEEPS):
+        alive = [c.alive for _, c in slabs]
+        total = sum(alive)
+        if total <= goal or not any(going):
+            break
+        stops = _shares(alive, total - goal)
+        todo = [r for r in range(REGIONS) if going[r]]
+        for r, more in zip(todo, _each(lambda r, it=it, stops=stops: slabs[r][1].sweep(it, stops[r]), todo)):
+            going[r] = more
+    counts = [c.counts for _, c in slabs]
+    # (finishing lets go of the collapse states)
+    runs = _each(lambda slab: (slab[0], slab[1].finish()), slabs)
     slabs = None
     d_in = _input_defects(F0, n0, lab, seam, counts, defects)
 
@@ -165,7 +175,7 @@ def split_run(V0, F0, locked, target, agg, Q0, run_one, defects):
         lock_b = rim[ids_b] | frozen_m[ids_b]
         vmap_b = np.where(rep >= 0, loc[np.maximum(rep, 0)], -1)
         if Q0 is None:
-            Qb = _jit(_cluster_quadrics_kernel)(V0, F0[_near_band(V0, vmap_b, centroids)], vmap_b, ids_b.size)
+            Qb = plane_quadrics(V0, F0[_near_band(V0, vmap_b, centroids)], vmap_b, ids_b.size)
         else:
             Qb = np.zeros((ids_b.size, 10))
             members = np.flatnonzero(vmap_b >= 0)
@@ -198,22 +208,6 @@ def split_run(V0, F0, locked, target, agg, Q0, run_one, defects):
     return _Run(V, F, oid, size == 1, rep, d_in, sweeps, skipped)
 
 
-def load_kernels() -> None:
-    """Load this module's compiled kernels (first calls, on the caller's thread)."""
-    V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
-    F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]], dtype=np.int64)
-    from .decimate import Collapse
-
-    lab = _face_slabs(V, F, 2)
-    vmask = _vertex_slabs(F, lab, 4)
-    _slab_kernel(V, F, lab, vmask, 0, np.zeros(4, dtype=bool), np.zeros((0, 10)))
-    c = Collapse(V, F, np.zeros(4, dtype=bool), 7.0)
-    c.sweep(0, 4)
-    c.finish()
-    _band_kernel(F, _popcount_gt1(vmask), 4, BAND_RINGS)
-    _seam_half_edges(F, _popcount_gt1(vmask), lab)
-
-
 def _input_defects(F0, n0, lab, seam, slab_counts, defects):
     """The input's edge defects, from the slabs' own counts where that is exact.
 
@@ -225,8 +219,6 @@ def _input_defects(F0, n0, lab, seam, slab_counts, defects):
     slabs' open edges are twice the cut ones. Otherwise (rare: decimation
     inputs are mostly closed surfaces) the whole input is counted.
     """
-    from .decimate import _Defects
-
     counts = np.sum(np.array(slab_counts, dtype=np.int64), axis=0)
     if counts[1] == 0 and counts[2] == 0:
         a, b, r = _seam_half_edges(F0, seam, lab)
@@ -241,23 +233,13 @@ def _input_defects(F0, n0, lab, seam, slab_counts, defects):
     return defects(F0, n0)
 
 
-@njit(cache=True, nogil=True)
-def _seam_half_edges(F, seam, lab):  # pragma: no cover - compiled
-    """The directed edges between two seam vertices, with the slab of their face."""
-    k = 0
-    for f in range(F.shape[0]):
-        for j in range(3):
-            if seam[F[f, j]] and seam[F[f, (j + 1) % 3]]:
-                k += 1
-    a = np.empty(k, np.int64)
-    b = np.empty(k, np.int64)
-    r = np.empty(k, np.int64)
-    k = 0
-    for f in range(F.shape[0]):
-        for j in range(3):
-            if seam[F[f, j]] and seam[F[f, (j + 1) % 3]]:
-                a[k], b[k], r[k] = F[f, j], F[f, (j + 1) % 3], lab[f]
-                k += 1
+def _seam_half_edges(F, seam, lab):
+    """The directed edges between two seam vertices, with the slab of their face: ``(a, b, slab)``."""
+    F = np.ascontiguousarray(F, dtype=np.int64)
+    seam8 = np.ascontiguousarray(seam, dtype=np.bool_).view(np.uint8)
+    k = int(_dsp_seam_count(F, F.shape[0], seam8))
+    a, b, r = (np.empty(k, np.int64) for _ in range(3))
+    _dsp_seam_fill(F, F.shape[0], seam8, np.ascontiguousarray(lab, dtype=np.int64), a, b, r)
     return a, b, r
 
 
@@ -272,8 +254,15 @@ def _shares(alive: list[int], excess: int) -> list[int]:
 
 
 def _workers() -> int:
-    """Threads for the slabs: numba's thread count (what a batch worker is given), at most one per slab."""
-    return max(1, min(REGIONS, int(numba.config.NUMBA_NUM_THREADS)))
+    """Threads for the slabs: :func:`mcube.native.threads` (what a batch worker is given), at most one per slab."""
+    return max(1, min(REGIONS, threads()))
+
+
+def _each(fn, items: list) -> list:
+    """``[fn(x) for x in items]``, the items spread over :func:`_workers` threads (the GIL is
+    released in the kernels); the results do not depend on the number of threads."""
+    parts = parallel(lambda a, b: [fn(x) for x in items[a:b]], len(items), chunks=_workers())
+    return [y for part in parts for y in part]
 
 
 def _face_slabs(V, F, k):
@@ -291,38 +280,23 @@ def _face_slabs_and_centroids(V, F, k):
     return _slab_labels(c, cuts), (c, axis, span)
 
 
-@njit(cache=True, nogil=True)
-def _centroid_sums(V, F):  # pragma: no cover - compiled
+def _centroid_sums(V, F):
     """Three times each face's centroid coordinate along the axis of V's longest extent,
     that axis, and the largest extent of a face along it."""
-    lo = np.full(3, np.inf)
-    hi = np.full(3, -np.inf)
-    for i in range(V.shape[0]):
-        for a in range(3):
-            lo[a] = min(lo[a], V[i, a])
-            hi[a] = max(hi[a], V[i, a])
-    axis = 0
-    for a in (1, 2):
-        if hi[a] - lo[a] > hi[axis] - lo[axis]:
-            axis = a
+    V = np.ascontiguousarray(V, dtype=np.float64)
+    F = np.ascontiguousarray(F, dtype=np.int64)
     c = np.empty(F.shape[0])
-    span = 0.0
-    for f in range(F.shape[0]):
-        x0, x1, x2 = V[F[f, 0], axis], V[F[f, 1], axis], V[F[f, 2], axis]
-        c[f] = x0 + x1 + x2
-        span = max(span, max(x0, x1, x2) - min(x0, x1, x2))
-    return c, axis, span
+    axis, span = np.zeros(1, np.int64), np.zeros(1)
+    _dsp_centroid_sums(V, V.shape[0], F, F.shape[0], c, axis, span)
+    return c, int(axis[0]), float(span[0])
 
 
-@njit(cache=True, nogil=True)
-def _slab_labels(c, cuts):  # pragma: no cover - compiled
+def _slab_labels(c, cuts):
     """``searchsorted(cuts, c, side="right")`` for a few sorted cuts."""
+    c = np.ascontiguousarray(c, dtype=np.float64)
+    cuts = np.ascontiguousarray(cuts, dtype=np.float64)
     lab = np.empty(c.shape[0], np.int64)
-    for f in range(c.shape[0]):
-        r = 0
-        while r < cuts.shape[0] and c[f] >= cuts[r]:
-            r += 1
-        lab[f] = r
+    _dsp_slab_labels(c, c.shape[0], cuts, cuts.shape[0], lab)
     return lab
 
 
@@ -350,78 +324,47 @@ def _popcount_gt1(vmask):
     return (vmask & (vmask - np.uint32(1))) != 0
 
 
-@njit(cache=True, nogil=True)
-def _vertex_slabs(F, lab, n):  # pragma: no cover - compiled
-    """Per vertex, one bit per slab using it."""
-    vmask = np.zeros(n, np.uint32)
-    for f in range(F.shape[0]):
-        bit = np.uint32(1) << np.uint32(lab[f])
-        for j in range(3):
-            vmask[F[f, j]] |= bit
+def _vertex_slabs(F, lab, n):
+    """Per vertex, one bit per slab using it (uint32)."""
+    F = np.ascontiguousarray(F, dtype=np.int64)
+    vmask = np.zeros(int(n), np.uint32)
+    _dsp_vertex_slabs(F, F.shape[0], np.ascontiguousarray(lab, dtype=np.int64), vmask)
     return vmask
 
 
-@njit(cache=True, nogil=True)
-def _slab_kernel(V, F, lab, vmask, r, locked, Q0):  # pragma: no cover - compiled
-    """Slab ``r`` as a mesh of its own: ``(ids, V, F, locked, Q0)``, the seam locked."""
-    n = V.shape[0]
-    bit = np.uint32(1) << np.uint32(r)
-    loc = np.full(n, -1, np.int64)
-    k = 0
-    for v in range(n):
-        if vmask[v] & bit:
-            loc[v] = k
-            k += 1
-    ids = np.empty(k, np.int64)
-    Vr = np.empty((k, 3))
-    lockr = np.empty(k, np.bool_)
+def _slab_kernel(V, F, lab, vmask, r, locked, Q0):
+    """Slab ``r`` as a mesh of its own: ``(ids, V, F, locked, Q0)``, the seam locked.
+
+    ``Q0``: per-vertex quadrics (one row per vertex of ``V``), or an empty
+    array (the slab's is then empty too).
+    """
+    V = np.ascontiguousarray(V, dtype=np.float64)
+    F = np.ascontiguousarray(F, dtype=np.int64)
+    lab = np.ascontiguousarray(lab, dtype=np.int64)
+    vmask = np.ascontiguousarray(vmask, dtype=np.uint32)
+    n, m = V.shape[0], F.shape[0]
+    sizes = np.zeros(2, np.int64)
+    _dsp_slab_sizes(vmask, n, lab, m, int(r), sizes)
+    k, mr = int(sizes[0]), int(sizes[1])
     with_q = Q0.shape[0] == n
-    Qr = np.empty((k if with_q else 0, 10))
-    for v in range(n):
-        i = loc[v]
-        if i >= 0:
-            ids[i] = v
-            Vr[i, 0], Vr[i, 1], Vr[i, 2] = V[v, 0], V[v, 1], V[v, 2]
-            lockr[i] = locked[v] or vmask[v] != bit
-            if with_q:
-                for c in range(10):
-                    Qr[i, c] = Q0[v, c]
-    mr = 0
-    for f in range(F.shape[0]):
-        if lab[f] == r:
-            mr += 1
-    Fr = np.empty((mr, 3), np.int64)
-    j = 0
-    for f in range(F.shape[0]):
-        if lab[f] == r:
-            Fr[j, 0], Fr[j, 1], Fr[j, 2] = loc[F[f, 0]], loc[F[f, 1]], loc[F[f, 2]]
-            j += 1
+    Q0 = np.ascontiguousarray(Q0, dtype=np.float64) if with_q else np.zeros((1, 10))
+    ids, Vr, Fr = np.empty(k, np.int64), np.empty((k, 3)), np.empty((mr, 3), np.int64)
+    lockr, Qr = np.empty(k, np.bool_), np.empty((k if with_q else 0, 10))
+    if _dsp_slab(V, n, F, m, lab, vmask, int(r), np.ascontiguousarray(locked, dtype=np.bool_).view(np.uint8),
+                 Q0, int(with_q), ids, Vr, Fr, lockr.view(np.uint8), Qr if with_q else np.zeros((1, 10))):
+        raise MemoryError("decimation: out of memory")
     return ids, Vr, Fr, lockr, Qr
 
 
-@njit(cache=True, nogil=True)
-def _band_kernel(F, core, n, rings):  # pragma: no cover - compiled
+def _band_kernel(F, core, n, rings):
     """Faces within ``rings`` rings of the ``core`` vertices, and the band's rim.
 
     The rim is the band's vertices that a face outside the band also uses:
     they stay where they are, so the band fits back into the rest.
     """
-    m = F.shape[0]
-    near = core.copy()
-    band = np.zeros(m, np.bool_)
-    for _ in range(rings):
-        for f in range(m):
-            if near[F[f, 0]] or near[F[f, 1]] or near[F[f, 2]]:
-                band[f] = True
-        for f in range(m):
-            if band[f]:
-                near[F[f, 0]] = True
-                near[F[f, 1]] = True
-                near[F[f, 2]] = True
-    rim = np.zeros(n, np.bool_)
-    for f in range(m):
-        if not band[f]:
-            rim[F[f, 0]] = True
-            rim[F[f, 1]] = True
-            rim[F[f, 2]] = True
+    F = np.ascontiguousarray(F, dtype=np.int64)
+    band, rim = np.zeros(F.shape[0], np.bool_), np.zeros(int(n), np.bool_)
+    if _dsp_band(F, F.shape[0], np.ascontiguousarray(core, dtype=np.bool_).view(np.uint8), int(n), int(rings),
+                 band.view(np.uint8), rim.view(np.uint8)):
+        raise MemoryError("decimation: out of memory")
     return band, rim
