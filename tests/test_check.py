@@ -506,7 +506,7 @@ def test_million_face_timing():
 
 def test_any_tree_order_gives_the_same_check():
     """check_mesh(tree_order=...) only changes the search tree: same pairs, cavities and verdict; bad orders ignored."""
-    from mcube.warmup import tiny_solid
+    from meshes import tiny_solid
 
     solid = tiny_solid()  # an octahedron with an octahedral cavity
     v, f = solid.vertices, solid.faces

@@ -4,7 +4,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mcube import warmup
 from mcube.mesh.check import check_mesh
 from mcube.model import Mesh, Volume
 from mcube.stages import guard
@@ -26,8 +25,8 @@ def sphere() -> Mesh:
 
 
 def _push_through_after_decimating(monkeypatch) -> list:
-    """Make every decimation (but the kernel warm-up's) push its top vertex through the
-    far wall; returns the list of the frozen counts each such call was given."""
+    """Make every decimation push its top vertex through the far wall; returns the list of
+    the frozen counts each such call was given."""
     import mcube.stages.decimate as dec
 
     real = dec.decimate
@@ -35,8 +34,6 @@ def _push_through_after_decimating(monkeypatch) -> list:
 
     def flaky(mesh, frozen=None, **kw):
         res = real(mesh, frozen=frozen, **kw)
-        if mesh.n_faces == warmup.tiny_solid().n_faces:
-            return res  # the kernel warm-up's
         seen.append(None if frozen is None else int(frozen.sum()))
         v = res.mesh.vertices.copy()
         v[int(np.argmax(v[:, 2]))] = (0.0, 0.0, -25.0)
@@ -78,9 +75,7 @@ def test_undamaged_result_is_checked_once(sphere, monkeypatch):
     real = check.check_mesh
     monkeypatch.setattr(check, "check_mesh", lambda m, **kw: calls.append(m.n_faces) or real(m, **kw))
     g = guard.smooth_and_decimate(sphere, smooth_iterations=10, decimation={"reduction": 0.5})
-    # (the kernel warm-up checks a 16-face solid during the decimation: not a check of this mesh)
-    ours = [n for n in calls if n != warmup.tiny_solid().n_faces]
-    assert g.check.print_ready and g.rounds == 0 and ours == [g.mesh.n_faces]
+    assert g.check.print_ready and g.rounds == 0 and calls == [g.mesh.n_faces]
     assert g.mesh.n_faces == pytest.approx(0.5 * sphere.n_faces, rel=0.02)
     rec = {s["name"]: s for s in g.stages}
     assert rec["smooth"]["vertices_restored"] == 0 and rec["decimate"]["faces"] == g.mesh.n_faces
@@ -90,13 +85,9 @@ def test_decimation_damage_is_undone_in_place(sphere, monkeypatch):
     """A decimator that pushes one output vertex through the far wall: the
     collapses around it are undone without a second decimation."""
     seen = _push_through_after_decimating(monkeypatch)
-    announced = []
-    g = guard.smooth_and_decimate(sphere, smooth_iterations=0, decimation={"reduction": 0.5},
-                                  on_candidate=announced.append)
+    g = guard.smooth_and_decimate(sphere, smooth_iterations=0, decimation={"reduction": 0.5})
     assert g.check.print_ready and check_mesh(g.mesh).print_ready and g.rounds >= 1
     assert seen == [None]  # one decimation, repaired by splicing
-    # the repaired mesh was announced before its last check (a caller measures it meanwhile)
-    assert announced and announced[-1] is g.mesh
     # only a patch came back undecimated: the reduction stays within 1 % of the target
     assert g.mesh.n_faces <= 0.5 * sphere.n_faces * 1.01 + 2
     assert g.mesh.vertices[:, 2].min() > -16.0  # nothing left beyond the south pole
@@ -200,8 +191,6 @@ def _cap_through_once(monkeypatch):
 
     def flaky(mesh, frozen=None, **kw):
         res = real(mesh, frozen=frozen, **kw)
-        if mesh.n_faces == warmup.tiny_solid().n_faces:
-            return res
         calls.append(kw)
         if len(calls) == 1:
             v = res.mesh.vertices.copy()
@@ -219,11 +208,8 @@ def test_spliced_patches_are_decimated_further(sphere, monkeypatch):
     the sound spliced mesh further (halving at most each time) and repairs that
     against it, until the target is met: print-ready, no reduction warning."""
     calls = _cap_through_once(monkeypatch)
-    announced = []
-    g = guard.smooth_and_decimate(sphere, smooth_iterations=0, decimation={"reduction": 0.5},
-                                  on_candidate=announced.append)
+    g = guard.smooth_and_decimate(sphere, smooth_iterations=0, decimation={"reduction": 0.5})
     assert len(calls) >= 2 and "reduction" not in calls[1] and calls[1]["target_faces"]  # then topped up
-    assert announced == []  # a splice that misses the face goal is never the result: not announced
     assert g.check.print_ready and check_mesh(g.mesh).print_ready
     assert g.mesh.n_faces <= 0.5 * sphere.n_faces * 1.01 + 2
     assert g.mesh.vertices[:, 2].min() > -16.0
@@ -260,8 +246,7 @@ def test_deep_reductions_go_in_steps(sphere, monkeypatch):
     calls = []
 
     def recording(mesh, **kw):
-        if mesh.n_faces != warmup.tiny_solid().n_faces:
-            calls.append((mesh.n_faces, kw.get("target_faces"), kw.get("quadrics") is not None))
+        calls.append((mesh.n_faces, kw.get("target_faces"), kw.get("quadrics") is not None))
         return real(mesh, **kw)
 
     monkeypatch.setattr(dec, "decimate", recording)
@@ -276,36 +261,29 @@ def test_deep_reductions_go_in_steps(sphere, monkeypatch):
     assert guard._face_goal({"reduction": 0.9, "max_error_mm": 0.5}, n) is None
 
 
-def test_deviation_measured_in_the_background_is_the_same(tmp_path, monkeypatch):
-    """The pipeline measures the deviation in a thread, started while the
-    guard checks a repaired mesh and finished while the mesh is written; the
-    report is the one the in-thread measurement gives, bit for bit."""
+def test_a_repaired_mesh_reports_its_own_deviation(tmp_path, monkeypatch):
+    """After a repair round, the report's deviation is that of the final mesh against the cleaned
+    marching-cubes surface, and the report on disk says the same."""
     import json
 
     import nibabel as nib
 
-    import mcube.mesh.deviation as deviation
     from mcube.job import run_extract
+    from mcube.mesh.deviation import surface_deviation
     from mcube.options import ExtractOptions
 
     sdf, aff = _ball()
     ras = np.diag([-1.0, -1.0, 1.0, 1.0]) @ aff
     nib.save(nib.Nifti1Image(-sdf, ras), tmp_path / "ball.nii.gz")
     _push_through_after_decimating(monkeypatch)  # a repair round in every run
-    started = []
-    background = deviation.in_background
-    import sys
+    opts = ExtractOptions(iso=0.0, kind="intensity", smooth=0)
+    rep = run_extract(tmp_path / "ball.nii.gz", tmp_path / "a.stl", opts)
+    assert rep["stages"][-1]["name"] == "deviation" and rep["print_ready"]
+    raw = extract_surface(Volume(-sdf, aff, kind="intensity"), 0.0)
+    from mcube.io.mesh_read import read_mesh
 
-    monkeypatch.setattr(deviation, "in_background",
-                        lambda *a: started.append(sys._getframe(1).f_code.co_name) or background(*a))
-    opts = ExtractOptions(iso=0.0, kind="intensity", smooth=0)  # (smoothed, the repair patch grows past the goal)
-    threaded = run_extract(tmp_path / "ball.nii.gz", tmp_path / "a.stl", opts)
-    monkeypatch.setattr(deviation, "in_background", lambda *a: None)  # measured in the caller's thread
-    plain = run_extract(tmp_path / "ball.nii.gz", tmp_path / "b.stl", opts)
-    assert started == ["measure_candidate"]  # once, for the repaired mesh the guard announced
-    assert [s["name"] for s in threaded["stages"]] == [s["name"] for s in plain["stages"]]
-    assert threaded["stages"][-1]["name"] == "deviation"
+    dmax, dmean = surface_deviation(read_mesh(tmp_path / "a.stl"), raw)
     on_disk = json.loads((tmp_path / "a.json").read_text())
-    for key in ("max_deviation_mm", "mean_deviation_mm"):
-        assert threaded[key] == plain[key] == on_disk[key] and 0 < threaded[key] < 1.5
-    assert threaded["print_ready"] and threaded["faces"] == plain["faces"]
+    for key, value in (("max_deviation_mm", dmax), ("mean_deviation_mm", dmean)):
+        assert rep[key] == on_disk[key] and 0 < rep[key] < 1.5
+        assert rep[key] == pytest.approx(value, rel=0.05, abs=1e-3)
