@@ -331,6 +331,49 @@ def contours(
 # ----------------------------------------------------- /preview, contours ---
 
 
+# ------------------------------------------------------------------ view ---
+# `mcube view` (issue 19). Payloads in mcube.render.view, the server in mcube.serve.
+@app.command()
+def view(
+    input: Path = typer.Argument(..., help="Anything `mcube extract` takes: DICOM folder, NIfTI/NRRD/MHA, label map, SEG, RTSTRUCT."),
+    preset: Optional[str] = typer.Option(None, "--preset", help="Starting preset (bone, skin, soft_tissue; see `mcube presets`)."),
+    iso: Optional[float] = typer.Option(None, "--iso", help="Starting isovalue (HU for CT). Default: the preset's, bone for CT."),
+    port: int = typer.Option(0, "--port", help="Port to listen on (0: any free port)."),
+    host: str = typer.Option("127.0.0.1", "--host", help="Address to listen on; anything but loopback gets a warning."),
+    no_browser: bool = typer.Option(False, "--no-browser", help="Do not open a browser; just print the URL."),
+    export_dir: Path = typer.Option(Path("."), "--export-dir", help="Folder the Export button writes into."),
+    series: Optional[str] = typer.Option(None, "--series", help="DICOM SeriesInstanceUID to use (see `mcube info`)."),
+    reference: Optional[Path] = typer.Option(None, "--reference", help="RTSTRUCT: the referenced CT folder."),
+    frame: Optional[int] = typer.Option(None, "--frame", help="4-D images: the frame to show."),
+    kind: Optional[str] = typer.Option(None, "--kind", help="Override value kind: intensity|labels|mask|probability|distance."),
+    label_table: Optional[Path] = typer.Option(None, "--label-table", help="Label names/colours file."),
+    spacing: Optional[str] = typer.Option(None, "--spacing", help=".npy input: voxel spacing in mm."),
+    origin: Optional[str] = typer.Option(None, "--origin", help=".npy input: LPS origin of voxel 0 in mm."),
+) -> None:
+    """Interactive 3-D view in the browser: drag the iso, toggle labels, export what you see."""
+    from .errors import OutputError
+
+    if not export_dir.is_dir():
+        raise OutputError(f"--export-dir {export_dir} is not a folder; create it first")
+    if preset is not None:
+        from .presets import load_preset
+
+        load_preset(preset)  # unknown names: exit 2 before loading anything
+    load_options = dict(series=series, reference=str(reference) if reference else None, frame=frame, kind=kind,
+                        spacing=_floats3(spacing, "--spacing"), origin=_floats3(origin, "--origin"))
+    from .io.load import load_volume
+    from .render.view import prepare
+
+    loaded = load_volume(input, frame=frame, spacing=load_options["spacing"], origin=load_options["origin"],
+                         series_uid=series, kind=kind, reference=load_options["reference"])
+    model = prepare(loaded, input, preset=preset, iso=iso, load_options=load_options,
+                    label_table=str(label_table) if label_table else None)
+    from .serve import serve
+
+    raise typer.Exit(serve(model, host=host, port=port, export_dir=export_dir, open_browser=not no_browser))
+# ----------------------------------------------------------------- /view ---
+
+
 def _on_sigterm(signum, frame):
     # Unwind through the atomic writers (they delete their temporary files).
     raise KeyboardInterrupt
