@@ -8,10 +8,10 @@ What is shown when (README, "mcube view")
 -----------------------------------------
 * Intensity inputs (CT, MR), masks, probabilities, distance fields: the plain
   marching-cubes surface at the slider's iso (``mcube extract --raw``). While
-  the slider is dragged, a *coarse* surface from a 2x block-averaged copy of
-  the volume (block mean, so thin bone does not alias away; only along axes
-  whose spacing is within 1.5x of the finest, so 3 mm slices keep theirs); on
-  release the *full* surface. Volumes under :data:`COARSE_MIN_VOXELS` are always
+  the slider is dragged, a *coarse* surface from a block-averaged copy of the
+  volume of about :data:`COARSE_VOXELS` voxels (:func:`coarse_step`: the finest
+  axes are coarsened first, so 3 mm slices keep theirs); on release the *full*
+  surface. Volumes under :data:`COARSE_MIN_VOXELS` are always
   shown in full.
 * Label maps, DICOM SEG, RTSTRUCT: one mesh per structure, built once by
   :func:`label_meshes` (the same extraction ``mcube extract --labels`` starts
@@ -47,7 +47,10 @@ from ..errors import EmptyResultError, UsageError
 from ..model import Mesh, Volume
 
 #: Volumes smaller than this are extracted in full even while dragging.
-COARSE_MIN_VOXELS = 4_000_000
+COARSE_MIN_VOXELS = 6_000_000
+#: Voxels of the coarse volume shown while dragging: ~100 k faces for a CT's
+#: bone, which the page receives and draws within the latency budget (README).
+COARSE_VOXELS = 4_000_000
 #: Presets offered as buttons for intensity inputs (values come from configs/).
 VIEW_PRESETS = ("bone", "skin", "soft_tissue")
 #: Export formats the page offers (``mcube extract`` writes them all).
@@ -213,18 +216,33 @@ def _default_iso(volume: Volume) -> float:
     return float(centres[int(np.argmax(between))])
 
 
-def coarse_volume(volume: Volume) -> tuple[Volume | None, tuple[int, int, int]]:
-    """The volume block-averaged 2x along its finer axes, for the surface shown while dragging.
+def coarse_step(spacing, shape, budget: int = COARSE_VOXELS) -> tuple[int, int, int]:
+    """Block size of the coarse volume: finest axis (in mm) coarsened first, until ``budget`` voxels remain.
 
-    Axes whose spacing is over 1.5x the finest keep full resolution (CT's 3 mm
-    slices would otherwise become 6 mm). The block mean of voxels ``2a`` and
-    ``2a + 1`` sits at index ``2a + 0.5``; the affine says so.
+    The pancreas CT (1.07 x 1.07 x 3 mm, 512 x 512 x 134) gets (3, 3, 1):
+    3.2 x 3.2 x 3 mm; a 0.8 x 0.8 x 1 mm 512 x 512 x 300 CT gets (3, 3, 3).
+    """
+    step = [1, 1, 1]
+    while math.prod(n // s for n, s in zip(shape, step)) > budget:
+        a = min((ax for ax in range(3) if shape[ax] // (step[ax] + 1) >= 4),
+                key=lambda ax: (step[ax] * spacing[ax], ax), default=None)
+        if a is None:
+            break
+        step[a] += 1
+    return tuple(step)
+
+
+def coarse_volume(volume: Volume) -> tuple[Volume | None, tuple[int, int, int]]:
+    """The volume block-averaged to about :data:`COARSE_VOXELS` voxels, for the surface shown while dragging.
+
+    Block means, not every n-th voxel, so thin bone does not alias away. The
+    mean of voxels ``s a`` to ``s a + s - 1`` sits at index ``s a + (s - 1) / 2``;
+    the affine says so.
     """
     data = volume.data
     if data.size < COARSE_MIN_VOXELS:
         return None, (1, 1, 1)
-    sp = volume.spacing
-    step = tuple(2 if (s <= 1.5 * sp.min() and n >= 4) else 1 for s, n in zip(sp, data.shape))
+    step = coarse_step(volume.spacing, data.shape)
     if step == (1, 1, 1):
         return None, step
     n = [(size // s) * s for size, s in zip(data.shape, step)]

@@ -27,8 +27,11 @@ const $ = (id) => document.getElementById(id);
 const state = {
   info: null, iso: null, preset: null, shown: null, inflight: false, pending: null, latencies: [],
   surface: null, labelMeshes: new Map(), labelFigures: null, radius: 100, slicePlane: 'axial', slice: null,
-  frames: 0, lastError: null,
+  frames: 0, lastError: null, waiters: [], figureWaiters: [],
 };
+// Promises for the tests: the next surface on screen, the next figures shown.
+state.nextSurface = () => new Promise((resolve) => state.waiters.push(resolve));
+state.nextFigures = () => new Promise((resolve) => state.figureWaiters.push(resolve));
 window.mcubeView = state;  // read by the browser tests (latencies, what is shown)
 
 function status(text, error = false) {
@@ -56,12 +59,28 @@ function parseMeshes(buf) {
   return head;
 }
 
+// Area-weighted vertex normals in one pass over the typed arrays (three's
+// computeVertexNormals took 50-140 ms for 150 k faces here; this 5-10 ms).
+// Left unnormalised: three's Phong shaders normalise per vertex and pixel.
+function vertexNormals(pos, idx) {
+  const n = new Float32Array(pos.length);
+  for (let f = 0; f < idx.length; f += 3) {
+    const a = 3 * idx[f], b = 3 * idx[f + 1], c = 3 * idx[f + 2];
+    const ux = pos[b] - pos[a], uy = pos[b + 1] - pos[a + 1], uz = pos[b + 2] - pos[a + 2];
+    const vx = pos[c] - pos[a], vy = pos[c + 1] - pos[a + 1], vz = pos[c + 2] - pos[a + 2];
+    const nx = uy * vz - uz * vy, ny = uz * vx - ux * vz, nz = ux * vy - uy * vx;
+    n[a] += nx; n[a + 1] += ny; n[a + 2] += nz;
+    n[b] += nx; n[b + 1] += ny; n[b + 2] += nz;
+    n[c] += nx; n[c + 1] += ny; n[c + 2] += nz;
+  }
+  return n;
+}
+
 function geometry(part) {
   const g = new BufferGeometry();
   g.setAttribute('position', new BufferAttribute(part.pos, 3));
+  g.setAttribute('normal', new BufferAttribute(vertexNormals(part.pos, part.idx), 3));
   g.setIndex(new BufferAttribute(part.idx, 1));
-  g.computeVertexNormals();
-  g.computeBoundingSphere();
   return g;
 }
 
@@ -74,7 +93,15 @@ function material(rgb) {
 
 // ------------------------------------------------------------------ 3-D view
 const box = $('view3d');
-const renderer = new WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
+// Multisampling costs a software rasteriser (SwiftShader: no GPU, as in headless
+// test browsers) about half of every frame; real GPUs keep it.
+const software = (() => {
+  const gl = document.createElement('canvas').getContext('webgl2');
+  const ext = gl && gl.getExtension('WEBGL_debug_renderer_info');
+  return !gl || /swiftshader|llvmpipe|software/i.test(ext ? gl.getParameter(ext.UNMASKED_RENDERER_WEBGL) : '');
+})();
+const renderer = new WebGLRenderer({ antialias: !software, preserveDrawingBuffer: true });
+state.software = software;
 renderer.outputColorSpace = LinearSRGBColorSpace;
 renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
 renderer.autoClear = false;
@@ -192,6 +219,7 @@ state.markerScreen = (letter) => {
   return [(v.x + 1) / 2 * MARKER_PX, box.clientHeight - (v.y + 1) / 2 * MARKER_PX];
 };
 state.setView = setView;
+state.drawNow = () => draw();
 
 // ------------------------------------------------------------------- figures
 const fmt = (v, unit, k = 1) => (v == null ? '-' : `${(v / k).toLocaleString('en-US', { maximumFractionDigits: 1 })} ${unit}`);
@@ -242,7 +270,11 @@ function showSurface(h, wish, tArrived) {
   const part = h.parts[0];
   const old = state.surface;
   if (part.idx.length) {
-    const m = new Mesh(geometry(part), old ? old.material : material(BONE));
+    const tg = performance.now();
+    const g = geometry(part);
+    state.geomMs = performance.now() - tg;
+    const m = new Mesh(g, old ? old.material : material(BONE));
+    m.frustumCulled = false;  // always in view; saves the bounding sphere pass
     content.add(m);
     state.surface = m;
   } else state.surface = null;
@@ -256,12 +288,14 @@ function showSurface(h, wish, tArrived) {
   // The next frame callback comes once the swapped geometry's frame was produced.
   requestAnimationFrame(() => {
     const t = performance.now();
-    state.latencies.push({ iso: h.iso, detail: h.detail, faces: h.faces, ms: t - wish.t0,
-      fetch_ms: tArrived - wish.t0, upload_draw_ms: tDrawn - tArrived, server_ms: h.server_ms });
-    if (h.detail === 'full' || !state.info.coarse) refreshFigures(h.iso, h.detail);
-    else refreshFigures(h.iso, 'coarse');
+    const entry = { iso: h.iso, detail: h.detail, faces: h.faces, ms: t - wish.t0,
+      fetch_ms: tArrived - wish.t0, upload_draw_ms: tDrawn - tArrived, server_ms: h.server_ms,
+      geometry_ms: state.geomMs };
+    state.latencies.push(entry);
+    for (const w of state.waiters.splice(0)) w(entry);
+    refreshFigures(h.iso, h.detail);
+    redrawSlice();  // after the frame: the contour must not hold the surface back
   });
-  redrawSlice();
 }
 
 async function refreshFigures(iso, detail) {
@@ -270,6 +304,7 @@ async function refreshFigures(iso, detail) {
     if (state.shown && state.shown.iso === f.iso && state.shown.detail === f.detail) {
       showFigures(f, f.detail === 'coarse');
       state.figures = f;
+      for (const w of state.figureWaiters.splice(0)) w(f);
     }
   } catch (e) { status(`figures: ${e.message}`, true); }
 }
@@ -352,6 +387,7 @@ async function setupLabels(info) {
   for (const part of h.parts) {
     if (!part.idx.length) continue;
     const m = new Mesh(geometry(part), material(byLabel.get(part.label).color));
+    m.frustumCulled = false;
     content.add(m);
     state.labelMeshes.set(part.label, m);
   }
