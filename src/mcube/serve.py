@@ -49,6 +49,20 @@ STATIC = {
 CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' data: blob:; connect-src 'self'; "
        "base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
 LOOPBACK = ("127.0.0.1", "localhost", "[::1]")
+WILDCARD = ("0.0.0.0", "::", "")
+
+
+def _bracket(host: str) -> str:
+    return f"[{host}]" if ":" in host and not host.startswith("[") else host
+
+
+def _own_names() -> set[str]:
+    names = {socket.gethostname(), socket.getfqdn()}
+    try:
+        names |= {info[4][0] for info in socket.getaddrinfo(socket.gethostname(), None)}
+    except OSError:
+        pass
+    return names
 
 
 def _static_files() -> dict[str, bytes]:
@@ -71,7 +85,9 @@ class ViewApp:
         self.export_dir = export_dir
         self.port = port
         self.cookie = f"mcube_view_{port}"
-        names = set(LOOPBACK) | {host if ":" not in host or host.startswith("[") else f"[{host}]"}
+        names = set(LOOPBACK) | {_bracket(host)}
+        if host in WILDCARD:  # every name and address of this machine may be asked for
+            names |= {_bracket(n) for n in _own_names()}
         self.hosts = {f"{h}:{port}" for h in names}
         self.origins = {f"http://{h}" for h in self.hosts}
         self.files = _static_files()
@@ -116,6 +132,16 @@ def make_app(state: ViewApp):
         @staticmethod
         def _good(value) -> bool:
             return bool(value) and hmac.compare_digest(str(value).encode(), state.token.encode())
+
+        def log_exception(self, typ, value, tb):
+            if isinstance(value, tornado.web.HTTPError):
+                return  # a refusal, answered with its status; nothing to log
+            from .errors import bug_summary
+
+            # One line, as every mcube error; the traceback with --debug.
+            log.error("view: internal error in %s: %s (a bug; rerun with --debug for the traceback)",
+                      self.request.path, bug_summary(value), exc_info=(typ, value, tb) if log.isEnabledFor(
+                          logging.DEBUG) else None)
 
         def write_error(self, status_code, **kwargs):
             self.set_header("Content-Type", "text/plain; charset=utf-8")
@@ -279,7 +305,7 @@ def serve(model, *, host: str = "127.0.0.1", port: int = 0, export_dir: str | Pa
     port = sockets[0].getsockname()[1]
     token = secrets.token_urlsafe(24)
     state = ViewApp(model, token=token, export_dir=export_dir, host=host, port=port)
-    shown = "127.0.0.1" if host in ("127.0.0.1", "localhost") else (f"[{host}]" if ":" in host else host)
+    shown = "127.0.0.1" if host in ("127.0.0.1", "localhost", *WILDCARD) else _bracket(host)
     url = f"http://{shown}:{port}/?token={token}"
     return asyncio.run(_main(state, sockets, url, open_browser, ready))
 

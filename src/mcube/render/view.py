@@ -351,7 +351,8 @@ def pack_meshes(meshes: list[Mesh], centre, header: dict) -> bytes:
     raw += b" " * (_pad4(len(raw)) - len(raw))
     out = bytearray(MAGIC + struct.pack("<I", len(raw)) + raw)
     for b in blobs:
-        out += memoryview(np.ascontiguousarray(b)).cast("B")
+        if b.size:
+            out += memoryview(np.ascontiguousarray(b)).cast("B")
     return bytes(out)
 
 
