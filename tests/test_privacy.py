@@ -412,3 +412,70 @@ def test_error_paths(phi, tmp_path):
     leaks = scan_run(runs["iso-out-of-range"], out)
     assert not leaks, "\n".join(leaks[:10])
     assert (out / "exists" / "x.stl").read_bytes() == b"keep"
+
+
+# ---------------------------------------------------------------------------
+# mcube view (issue 19): the page, its API answers, its logs, its exports
+# ---------------------------------------------------------------------------
+def _view_session(args: list, export_dir: Path, calls: list[tuple[str, str, bytes | None]]) -> tuple[list, str, str]:
+    """Start `mcube --debug view ARGS`, make ``calls`` (method, path, body), stop it with SIGINT.
+
+    Returns ([(path, status, headers + body bytes)], stdout, stderr). --debug:
+    the most the server ever logs.
+    """
+    import http.client
+    import signal
+
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO / "src") + os.pathsep + env.get("PYTHONPATH", "")
+    p = subprocess.Popen([sys.executable, "-m", "mcube", "--debug", "view", *map(str, args), "--no-browser",
+                          "--export-dir", str(export_dir)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, env=env)
+    answers = []
+    try:
+        url = p.stdout.readline().strip()
+        assert url.startswith("http://127.0.0.1:"), p.stderr.read()
+        port, token = int(url.split(":")[2].split("/")[0]), url.split("token=")[1]
+        for method, path, body in [("GET", f"/?token={token}", None), ("GET", "/", None)] + calls:
+            conn = http.client.HTTPConnection("127.0.0.1", port, timeout=300)
+            headers = {"X-Mcube-Token": token, "Origin": f"http://127.0.0.1:{port}"}
+            if body is not None:
+                headers["Content-Type"] = "application/json"
+            conn.request(method, path, body=body, headers=headers)
+            r = conn.getresponse()
+            data = r.read()
+            answers.append((path, r.status, str(r.getheaders()).encode() + b"\n" + data))
+            conn.close()
+    finally:
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=60)
+    return answers, url + "\n" + out, err
+
+
+def test_view_page_api_logs_and_exports(phi, tmp_path):
+    """Every byte `mcube view` serves, prints or writes, for the marked CT, SEG and RTSTRUCT."""
+    ct_calls = [("GET", p, None) for p in (
+        "/static/view.js", "/static/view.css", "/api/info", "/api/surface?iso=300&detail=full",
+        "/api/surface?iso=300&detail=coarse", "/api/figures?iso=300&detail=full", "/api/slice?plane=axial",
+        "/api/slice?plane=coronal&position=0.3", "/api/surface?iso=9000", "/api/labels")]
+    ct_calls.append(("POST", "/api/export", json.dumps({"iso": 300, "preset": "bone", "format": "3mf"}).encode()))
+    label_calls = [("GET", p, None) for p in ("/api/info", "/api/labels", "/api/label-figures")]
+    label_calls.append(("POST", "/api/export", json.dumps({"labels": [1, 2], "format": "glb"}).encode()))
+    sessions = {"ct": ([phi["ct"]], ct_calls), "seg": ([phi["seg"]], label_calls),
+                "rt": ([phi["rt"], "--reference", phi["ct"]], label_calls)}
+    for name, (args, calls) in sessions.items():
+        out = tmp_path / name
+        out.mkdir()
+        answers, stdout, stderr = _view_session(args, out, calls)
+        statuses = {path: status for path, status, _ in answers}
+        assert statuses["/api/info"] == 200 and statuses["/api/export"] == 200, (name, statuses, stderr)
+        assert statuses.get("/api/labels", 200) == (400 if name == "ct" else 200) and statuses["/"] == 200
+        found = leaks_in("stdout", stdout.encode()) + leaks_in("stderr", stderr.encode())
+        for path, _, data in answers:
+            found += leaks_in(f"{name} {path}", data)
+        for f in sorted(out.rglob("*")):
+            found += leaks_in(f"name of {f}", str(f.relative_to(out)).encode())
+            if f.is_file():
+                found += leaks_in(str(f), f.read_bytes())
+        assert [f for f in out.rglob("*") if f.is_file()], f"{name}: the export wrote nothing"
+        assert not found, f"{name}: patient identifiers leaked:\n" + "\n".join(found[:20])
