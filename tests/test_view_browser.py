@@ -90,7 +90,7 @@ def test_page_loads_and_draws_the_surface(phantom_page):
     # Anterior view: the patient's left is on the viewer's right. The marker ball
     # (45 mm to the patient's left) widens the silhouette on the right only.
     cols = np.flatnonzero(surface.any(axis=0))
-    centre_col = b.evaluate(f"mcubeView.project([0, 0, 0])[0]")
+    centre_col = b.evaluate("mcubeView.project([0, 0, 0])[0]")
     marker_col = b.evaluate(f"mcubeView.project({MARKER_CENTRE.tolist()})[0]")
     assert marker_col > centre_col + 40
     right, left = cols.max() - centre_col, centre_col - cols.min()
