@@ -293,7 +293,13 @@ function showSurface(h, wish, tArrived) {
       geometry_ms: state.geomMs };
     state.latencies.push(entry);
     for (const w of state.waiters.splice(0)) w(entry);
-    refreshFigures(h.iso, h.detail);
+    // The full check (parts, print-readiness) costs ~1 s of CPU on a CT: asked
+    // for only once the slider has rested a moment, so a drag right after a
+    // release does not compete with it for the two cores.
+    clearTimeout(state.figTimer);
+    const shown = state.shown;
+    state.figTimer = setTimeout(() => { if (state.shown === shown) refreshFigures(h.iso, h.detail); },
+      h.detail === 'full' ? 300 : 0);
     redrawSlice();  // after the frame: the contour must not hold the surface back
   });
 }
@@ -467,12 +473,22 @@ function redrawSlice() {
   c.width = W; c.height = H;
   c.style.aspectRatio = `${W * h.pixel_mm[0]} / ${H * h.pixel_mm[1]}`;
   const x = c.getContext('2d'), img = x.createImageData(W, H);
-  const ct = state.info.presets && state.info.presets.length;
-  let lo = ct ? -1000 : state.info.range[0], hi = ct ? 1000 : state.info.range[1];
-  for (let i = 0; i < W * H; i++) {
-    const g = Math.max(0, Math.min(255, ((px[i] - lo) / (hi - lo)) * 255));
-    img.data[4 * i] = img.data[4 * i + 1] = img.data[4 * i + 2] = g;
-    img.data[4 * i + 3] = 255;
+  if (state.info.structures) {  // a label map: each label in its colour
+    const lut = new Map(state.info.structures.map((s) => [s.label, s.color]));
+    for (let i = 0; i < W * H; i++) {
+      const col = lut.get(px[i]) || [0, 0, 0];
+      img.data[4 * i] = col[0]; img.data[4 * i + 1] = col[1]; img.data[4 * i + 2] = col[2];
+      img.data[4 * i + 3] = 255;
+    }
+  } else {
+    // CT in a wide window (-1000..1000 HU) that shows air, soft tissue and bone; else the value range.
+    const ct = state.info.presets && state.info.presets.length;
+    const lo = ct ? -1000 : state.info.range[0], hi = ct ? 1000 : state.info.range[1];
+    for (let i = 0; i < W * H; i++) {
+      const g = Math.max(0, Math.min(255, ((px[i] - lo) / (hi - lo)) * 255));
+      img.data[4 * i] = img.data[4 * i + 1] = img.data[4 * i + 2] = g;
+      img.data[4 * i + 3] = 255;
+    }
   }
   x.putImageData(img, 0, 0);
   if (state.iso == null) return;
