@@ -234,6 +234,9 @@ def test_labels_listed_and_exported(tmp_path):
     path = write_nifti(label_phantom(), tmp_path / "seg.nii")
     from mcube.io.load import load_volume
 
+    assert {s.label: s.name for s in view.prepare(load_volume(path), path).structures} == {
+        1: "label_1", 3: "label_3", 5: "label_5"}  # a map that names nothing: no guessed anatomy
+    (tmp_path / "seg.csv").write_text("1,spleen\n3,kidney_left\n5,liver\n")  # a table beside it names them
     model = view.prepare(load_volume(path), path)
     (tmp_path / "out").mkdir()
     srv = Server(model, tmp_path / "out")

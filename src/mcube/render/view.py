@@ -122,7 +122,7 @@ def prepare(loaded: Volume | list[Volume], input_path: str | Path, *, preset: st
         :class:`mcube.options.ExtractOptions` fields the loader was given; the
         export and its command line repeat them.
     """
-    from ..pipeline import input_stem
+    from ..io.common import input_stem
     from ..presets import load_preset
 
     input_path = Path(input_path)
@@ -165,7 +165,7 @@ def prepare(loaded: Volume | list[Volume], input_path: str | Path, *, preset: st
 
 
 def _rgb(color, label: int) -> tuple[int, int, int]:
-    from ..labels import default_color
+    from ..io.label_table import default_color
 
     if color is None:
         return default_color(label)
@@ -173,17 +173,11 @@ def _rgb(color, label: int) -> tuple[int, int, int]:
 
 
 def _label_structures(volume: Volume, label_table: str | None) -> list[Structure]:
-    from ..labels import LabelTable, builtin_table, load_label_table, present_labels
+    from ..labels import names_for, present_labels
 
-    table = LabelTable.from_volume(volume) if volume.label_names else builtin_table("totalsegmentator")
-    if label_table:
-        table = table.merged(load_label_table(label_table))
-    out = []
-    for lab in present_labels(volume.data):
-        lab = int(lab)
-        name = table.name(lab) if lab in table else f"label_{lab}"
-        out.append(Structure(lab, name, _rgb(volume.label_colors.get(lab) or table.color(lab), lab)))
-    return out
+    table = names_for(volume, label_table)
+    return [Structure(int(lab), table.name(int(lab)), _rgb(table.color(int(lab)), int(lab)))
+            for lab in present_labels(volume.data)]
 
 
 def _structures_centre(structures: list[Structure]) -> np.ndarray:
