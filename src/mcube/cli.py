@@ -256,7 +256,7 @@ def batch(
 
 # ------------------------------------------------------ preview, contours ---
 # `mcube preview` and `mcube contours` (issue 8). Work in mcube.render.preview and
-# mcube.io.rtstruct_write; this block only parses.
+# mcube.contours; this block only parses.
 def _size(text: str):
     from .errors import UsageError
 
@@ -314,16 +314,23 @@ def contours(
     label: Optional[str] = typer.Option(None, "--labels", help="Label maps: all | 1,5,7 | names (default all)."),
     series: Optional[str] = typer.Option(None, "--series", help="SeriesInstanceUID in the reference folder."),
     label_text: str = typer.Option("mcube", "--structure-set-label", help="StructureSetLabel (max 16 characters)."),
+    holes: str = typer.Option("keyhole", "--holes",
+                              help="keyhole: one contour per region, holes joined by a zero-width channel "
+                                   "(every reader fills it alike) | separate: holes as their own contours."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing file."),
 ) -> None:
     """Write meshes or masks as an RT Structure Set on a reference CT's slices."""
+    from .errors import UsageError
     from .io.atomic import check_writable
 
+    if holes not in ("keyhole", "separate"):
+        raise UsageError(f"--holes takes keyhole or separate, got {holes!r}")
     check_writable(output, overwrite)
-    from .io.rtstruct_write import load_structures, write_rtstruct
+    from .contours import load_structures, write_rtstruct
 
     items = load_structures(inputs, labels=label, names=name)
-    res = write_rtstruct(items, reference, output, series_uid=series, structure_set_label=label_text)
+    res = write_rtstruct(items, reference, output, series_uid=series, structure_set_label=label_text,
+                         holes=holes)
     rois = ", ".join(f"{r['name']} ({r['n_contours']})" for r in res.rois)
     typer.echo(f"contours: {len(res.rois)} ROI(s) [{rois}] on {res.n_slices} slice(s) -> {res.path}")
     for w in res.warnings:

@@ -26,7 +26,12 @@ is filled with the even-odd rule applied to all edges of all that ROI's
 contours on the slice, which is the XOR of the individual polygons: nested
 contours become holes, disjoint ones islands. A voxel is inside when its
 centre is (edges use a half-open rule, so shared edges are not counted
-twice). Contours with fewer than 3 points, and non-closed contour types
+twice). Both hole conventions read alike: a hole as its own contour, or a
+keyhole (one polygon per region, the hole joined to its outline by a
+zero-width channel walked out and back): every edge is taken from its lower
+to its upper end before its crossings are computed, so the channel's two
+copies cross each row at bit-identical points and cancel, even where the
+channel runs through a pixel centre. Contours with fewer than 3 points, and non-closed contour types
 (POINT, OPEN_PLANAR...) are skipped with a warning; ROIs without contours are
 reported in the warnings, not raised.
 
@@ -298,6 +303,10 @@ def _fill_even_odd(polygons: list[np.ndarray], i0: int, ni: int, j0: int, nj: in
     b = np.concatenate([np.roll(p, -1, axis=0) for p in polygons])
     keep = a[:, 1] != b[:, 1]  # horizontal edges never cross a row
     a, b = a[keep], b[keep]
+    # Each edge from its lower to its upper end: an edge walked both ways (the channel of a
+    # keyhole) then gives bit-identical crossings that cancel, even through a pixel centre.
+    flip = a[:, 1] > b[:, 1]
+    a, b = np.where(flip[:, None], b, a), np.where(flip[:, None], a, b)
     if a.size == 0:
         return np.zeros((ni, nj), dtype=bool)
     lo_j = np.minimum(a[:, 1], b[:, 1])
