@@ -53,7 +53,13 @@ SNAP = 1e-9
 def signed_area(p: np.ndarray) -> float:
     """Shoelace area of a closed polygon (P, 2): positive when counter-clockwise."""
     x, y = p[:, 0], p[:, 1]
-    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+    return 0.5 * float(np.dot(x[:-1], y[1:]) - np.dot(x[1:], y[:-1]) + x[-1] * y[0] - x[0] * y[-1])
+
+
+def _box(p: np.ndarray) -> tuple[tuple[float, float], tuple[float, float]]:
+    """((x min, y min), (x max, y max)) of points (P, 2), column by column (see :func:`_nearest`)."""
+    x, y = p[:, 0], p[:, 1]
+    return (float(x.min()), float(y.min())), (float(x.max()), float(y.max()))
 
 
 def points_in_polygon(pts: np.ndarray, poly: np.ndarray) -> np.ndarray:
@@ -77,11 +83,11 @@ def nesting(polys: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     parent = np.full(n, -1, dtype=np.int64)
     if n < 2:
         return depth, parent
-    lo = np.array([p.min(axis=0) for p in polys])
-    hi = np.array([p.max(axis=0) for p in polys])
+    lo, hi = (np.array(v) for v in zip(*(_box(p) for p in polys)))
     area = np.array([abs(signed_area(p)) for p in polys])
     # Candidate containers: bounding box around and larger area.
-    cand = ((lo[None, :, :] <= lo[:, None, :]).all(axis=2) & (hi[:, None, :] <= hi[None, :, :]).all(axis=2)
+    cand = ((lo[None, :, 0] <= lo[:, None, 0]) & (lo[None, :, 1] <= lo[:, None, 1])
+            & (hi[:, None, 0] <= hi[None, :, 0]) & (hi[:, None, 1] <= hi[None, :, 1])
             & (area[None, :] > area[:, None]))
     np.fill_diagonal(cand, False)
     inside: list[list[int]] = [[] for _ in range(n)]
@@ -178,39 +184,49 @@ def keyhole(outer: np.ndarray, holes: list[np.ndarray]) -> tuple[np.ndarray, lis
     ring = np.asarray(outer, dtype=np.float64)
     bound = np.ones(ring.shape[0], dtype=bool)  # edge ring[e] -> ring[e+1] is a boundary (not a channel)
     todo = list(range(len(holes)))
-    best = {h: _closest(holes[h], ring, np.roll(ring, -1, axis=0))[0] for h in todo}
+    best = {h: _closest(holes[h], ring, np.roll(ring, -1, axis=0))[0] for h in todo}  # squared distances
+    lo, hi = (np.array(v) for v in zip(*(_box(p) for p in holes)))
     left: list[np.ndarray] = []
     while todo:
         h = min(todo, key=lambda i: best[i])
         todo.remove(h)
         others = [holes[i] for i in todo] + left  # holes to come, and holes left out, are walls too
-        got = _splice(ring, bound, holes[h], others)
+        got = _splice(ring, bound, holes[h], others, best[h])
         if got is None:
             left.append(holes[h])
             continue
         ring, bound = got
         hole = holes[h]
         hb = np.roll(hole, -1, axis=0)
-        for i in todo:  # the joined hole is now part of the boundary
-            best[i] = min(best[i], _closest(holes[i], hole, hb)[0])
+        for i in todo:  # the joined hole is now part of the boundary (unless its box is too far away)
+            gap = np.maximum(0.0, np.maximum(lo[h] - hi[i], lo[i] - hi[h]))
+            if float(gap @ gap) < best[i]:
+                best[i] = min(best[i], _closest(holes[i], hole, hb)[0])
     return ring, left
 
 
-def _splice(ring: np.ndarray, bound: np.ndarray, hole: np.ndarray, others: list[np.ndarray]):
+def _splice(ring: np.ndarray, bound: np.ndarray, hole: np.ndarray, others: list[np.ndarray], reach2: float):
     """Ring and flags with ``hole`` joined by its shortest crossing-free channel, or None.
 
     ``others``: the region's other holes, not part of the ring, which the channel must not cross.
+    ``reach2``: the squared distance from the hole to the ring's boundary (known already), so
+    only the boundary edges whose box lies that near the hole's box are searched.
     """
-    a = ring[bound]
-    b = np.roll(ring, -1, axis=0)[bound]
-    edge_of = np.flatnonzero(bound)
+    nxt = np.roll(ring, -1, axis=0)
+    reach = np.sqrt(reach2) * (1 + 1e-9) + 1e-9
+    (x0, y0), (x1, y1) = _box(hole)
+    rx, ry, nx, ny = ring[:, 0], ring[:, 1], nxt[:, 0], nxt[:, 1]
+    near = (bound & (np.maximum(rx, nx) >= x0 - reach) & (np.minimum(rx, nx) <= x1 + reach)
+            & (np.maximum(ry, ny) >= y0 - reach) & (np.minimum(ry, ny) <= y1 + reach))
+    edge_of = np.flatnonzero(near if near.any() else bound)
+    a, b = ring[edge_of], nxt[edge_of]
     d2, side, ia, ib, t = _closest(hole, a, b)
     if side == 0:  # hole vertex ia -> point t along boundary edge ib of the ring
         m_at, q_at = (ia, 0.0), (int(edge_of[ib]), t)
     else:  # ring boundary vertex (start of boundary edge ia) -> point t along hole edge ib
         m_at, q_at = (ib, t), (int(edge_of[ia]), 0.0)
     # Every edge the channel must not cross: the ring (channels included), this hole, the others.
-    walls = [(ring, np.roll(ring, -1, axis=0)), (hole, np.roll(hole, -1, axis=0))]
+    walls = [(ring, nxt), (hole, np.roll(hole, -1, axis=0))]
     walls += [(o, np.roll(o, -1, axis=0)) for o in others]
     wa = np.concatenate([w[0] for w in walls])
     wb = np.concatenate([w[1] for w in walls])
@@ -286,7 +302,7 @@ def _corner(ring: np.ndarray, r: int, m: np.ndarray) -> int:
     copy with its own corner; splicing into the right one keeps the polygon
     weakly simple (the fill is the same either way).
     """
-    copies = np.flatnonzero(np.all(ring == ring[r], axis=1))
+    copies = np.flatnonzero((ring[:, 0] == ring[r, 0]) & (ring[:, 1] == ring[r, 1]))
     if copies.size < 2:
         return r
     v = ring[r]
@@ -325,33 +341,42 @@ def _nearest(pts: np.ndarray, a: np.ndarray, b: np.ndarray):
     ``d_ub``, and a point can only be that near a segment when it lies within
     ``d_ub`` of the segment's bounding box, so only the points near the
     segments' overall box and the segments near those points' box are
-    measured against each other.
+    measured against each other. Columns are handled one by one: NumPy
+    reduces an (N, 2) array along its first axis some 30 times slower.
     """
-    pi = np.arange(pts.shape[0])
-    sj = np.arange(a.shape[0])
-    if pi.size * sj.size > 4096:
-        ps = pts[:: max(1, pi.size // 64)]
-        es = a[:: max(1, sj.size // 64)]
-        d_ub = float(np.sqrt(np.min(np.sum((ps[:, None, :] - es[None, :, :]) ** 2, axis=2)))) + 1e-9
-        s_lo, s_hi = np.minimum(a, b), np.maximum(a, b)
-        pi = pi[np.all((pts >= s_lo.min(axis=0) - d_ub) & (pts <= s_hi.max(axis=0) + d_ub), axis=1)]
-        p_lo, p_hi = pts[pi].min(axis=0) - d_ub, pts[pi].max(axis=0) + d_ub
-        sj = sj[np.all((s_hi >= p_lo) & (s_lo <= p_hi), axis=1)]
-    best = (np.inf, 0, 0, 0.0)
-    ab = b[sj] - a[sj]
-    l2 = np.einsum("ij,ij->i", ab, ab)
+    px, py = pts[:, 0], pts[:, 1]
+    ax, ay, bx, by = a[:, 0], a[:, 1], b[:, 0], b[:, 1]
+    if px.size * ax.size > 4096:
+        ps, es = slice(None, None, max(1, px.size // 64)), slice(None, None, max(1, ax.size // 64))
+        d_ub = float(np.sqrt(np.min((px[ps, None] - ax[None, es]) ** 2 + (py[ps, None] - ay[None, es]) ** 2)))
+        d_ub += 1e-9
+        x_lo, x_hi, y_lo, y_hi = np.minimum(ax, bx), np.maximum(ax, bx), np.minimum(ay, by), np.maximum(ay, by)
+        keep = ((px >= x_lo.min() - d_ub) & (px <= x_hi.max() + d_ub)
+                & (py >= y_lo.min() - d_ub) & (py <= y_hi.max() + d_ub))
+        pi = np.flatnonzero(keep)
+        qx, qy = px[pi], py[pi]
+        sj = np.flatnonzero((x_hi >= qx.min() - d_ub) & (x_lo <= qx.max() + d_ub)
+                            & (y_hi >= qy.min() - d_ub) & (y_lo <= qy.max() + d_ub))
+        ax, ay, bx, by = ax[sj], ay[sj], bx[sj], by[sj]
+    else:
+        pi, sj = np.arange(px.size), np.arange(ax.size)
+        qx, qy = px, py
+    ux, uy = bx - ax, by - ay
+    l2 = ux * ux + uy * uy
     l2 = np.where(l2 > 0, l2, 1.0)
+    best = (np.inf, 0, 0, 0.0)
     step = max(1, (1 << 18) // max(1, sj.size))
     for s in range(0, pi.size, step):
-        rows = pi[s: s + step]
-        ap = pts[rows][:, None, :] - a[sj][None, :, :]
-        t = np.clip(np.einsum("ijk,jk->ij", ap, ab) / l2, 0.0, 1.0)
-        d = ap - t[:, :, None] * ab[None, :, :]
-        d2 = np.einsum("ijk,ijk->ij", d, d)
+        dx = qx[s: s + step, None] - ax[None, :]
+        dy = qy[s: s + step, None] - ay[None, :]
+        t = np.clip((dx * ux + dy * uy) / l2, 0.0, 1.0)
+        dx -= t * ux
+        dy -= t * uy
+        d2 = dx * dx + dy * dy
         k = int(np.argmin(d2))
         i, j = divmod(k, d2.shape[1])
         if d2[i, j] < best[0]:
-            best = (float(d2[i, j]), int(rows[i]), int(sj[j]), float(t[i, j]))
+            best = (float(d2[i, j]), int(pi[s + i]), int(sj[j]), float(t[i, j]))
     return best
 
 
