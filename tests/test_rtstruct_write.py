@@ -2,7 +2,9 @@
 
 Round trips go through mcube's own reader (even-odd rasterisation at voxel
 centres): a mask on the CT grid must come back voxel for voxel; a mesh within
-2 % of the analytic volume.
+2 % of the analytic volume. Hole conventions (issue 18): keyholes and separate
+holes, read by mcube, plastimatch (skipped when not installed) and a small
+even-odd reader written here.
 """
 from __future__ import annotations
 
