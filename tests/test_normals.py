@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 import phantoms as P
 from mcube.model import Volume
@@ -55,3 +56,49 @@ def test_vertex_normals_only_for_formats_that_store_them(tmp_path, monkeypatch):
         assert len(calls) == expect, ext
     ply = (tmp_path / "m.ply").read_bytes()
     assert b"property float nx" in ply
+
+
+def _numpy_vertex_normals(V, F):
+    """The plain-numpy definition: cross products summed per vertex in face order, then unit length."""
+    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    vn = np.stack([np.bincount(F.ravel(), weights=np.repeat(fn[:, c], 3), minlength=len(V)) for c in range(3)], 1)
+    ln = np.linalg.norm(vn, axis=1, keepdims=True)
+    return np.divide(vn, ln, out=np.zeros_like(vn), where=ln > 0)
+
+
+def test_vertex_normals_equal_numpy_and_handle_edge_cases():
+    from mcube.mesh.normals import vertex_normals
+
+    rng = np.random.default_rng(2)
+    V = rng.normal(scale=30.0, size=(500, 3)) + [1e6, -2e5, 3e3]
+    F = rng.integers(0, 480, size=(1500, 3))  # 20 unused vertices: zero normals
+    F[:10, 2] = F[:10, 1]  # zero-area faces add nothing
+    got = vertex_normals(V, F)
+    assert np.array_equal(got, _numpy_vertex_normals(V, F))
+    assert not got[480:].any()
+    assert np.array_equal(vertex_normals(V, F.astype(np.int32)), got)
+    assert vertex_normals(V, F[:0]).shape == (500, 3) and not vertex_normals(V, F[:0]).any()
+    assert vertex_normals(V[:0], F[:0]).shape == (0, 3)
+    tri = np.array([[0.0, 0, 0], [2, 0, 0], [0, 3, 0]])
+    assert np.array_equal(vertex_normals(tri, [[0, 1, 2]]), [[0, 0, 1.0]] * 3)
+    deg = vertex_normals(tri, [[0, 1, 1]])
+    assert not deg.any()
+    nan = np.vstack([tri, [[np.nan, 0, 0]]])
+    out = vertex_normals(nan, [[0, 1, 2], [0, 1, 3]])
+    assert not out[[0, 1, 3]].any() and np.array_equal(out[2], [0, 0, 1.0])  # a NaN in the ring: zero, not NaN
+
+
+def test_mesh_normals_and_signed_volume_equal_numpy():
+    from mcube.mesh.measure import signed_volume
+    from mcube.model import Mesh
+
+    rng = np.random.default_rng(4)
+    V = rng.normal(scale=5.0, size=(200, 3)) + 400.0
+    F = rng.integers(0, 200, size=(600, 3))
+    assert np.array_equal(mesh_normals(Mesh(V, F)), _numpy_vertex_normals(V, F))
+    o = V.mean(axis=0)
+    a, b, c = V[F[:, 0]] - o, V[F[:, 1]] - o, V[F[:, 2]] - o
+    want = np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6
+    assert signed_volume(V, F) == pytest.approx(want, rel=1e-12)
+    assert signed_volume(V, F[:0]) == 0.0
+    assert signed_volume(V, F[:1]) == pytest.approx(np.dot(a[0], np.cross(b[0], c[0])) / 6, rel=1e-12)

@@ -304,3 +304,128 @@ def test_stray_vertices_do_not_change_the_framing(phantom_meshes):
     _, a = render_image([ell], supersample=1)
     _, b = render_image([stray], supersample=1)
     assert a.mm_per_px == b.mm_per_px
+
+
+# ----------------------------------------------------------------------------
+# the C rasteriser and shading against plain numpy
+# ----------------------------------------------------------------------------
+
+
+def _raster_reference(xy, depth, faces, h, w):
+    """Every pixel centre against every triangle, in face order, with the kernel's arithmetic."""
+    rr, cc = np.mgrid[0:h, 0:w].astype(np.float64)
+    zbuf = np.full((h, w), -np.inf)
+    fid = np.full((h, w), -1, np.int64)
+    bary = np.zeros((h, w, 3))
+    for f, (a, b, c) in enumerate(faces):
+        (x0, y0), (x1, y1), (x2, y2) = xy[a], xy[b], xy[c]
+        area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
+        if not abs(area) > 1e-12:
+            continue
+        inv = 1.0 / area
+        dx, dy = cc - x0, rr - y0
+        w1 = (dx * (y2 - y0) - dy * (x2 - x0)) * inv
+        w2 = (dy * (x1 - x0) - dx * (y1 - y0)) * inv
+        w0 = 1.0 - w1 - w2
+        z = w0 * depth[a] + w1 * depth[b] + w2 * depth[c]
+        box = ((cc >= math.ceil(min(x0, x1, x2))) & (cc <= math.floor(max(x0, x1, x2)))
+               & (rr >= math.ceil(min(y0, y1, y2))) & (rr <= math.floor(max(y0, y1, y2))))
+        hit = box & (w0 >= -1e-9) & (w1 >= -1e-9) & (w2 >= -1e-9) & (z > zbuf)
+        zbuf[hit], fid[hit] = z[hit], f
+        bary[hit] = np.stack([w0, w1, w2], -1)[hit]
+    return fid, bary
+
+
+def test_rasterize_matches_numpy():
+    from mcube.render.raster import rasterize
+
+    rng = np.random.default_rng(9)
+    n = 400
+    xy = rng.uniform(-6, 50, (n, 2))
+    xy[:150] = np.round(xy[:150])  # vertices on pixel centres: edges through centres
+    depth = rng.normal(size=n)
+    depth[:100] = 0.0  # equal depths: the first face keeps the pixel
+    faces = rng.integers(0, n, (300, 3))
+    faces[:10, 2] = faces[:10, 0]  # degenerate
+    fid, bary = rasterize(xy, depth, faces, (40, 45))
+    want_fid, want_bary = _raster_reference(xy, depth, faces, 40, 45)
+    assert (fid >= 0).mean() > 0.5
+    assert np.array_equal(fid, want_fid) and np.array_equal(bary, want_bary)
+    # nothing to draw
+    empty, _ = rasterize(xy, depth, faces[:0], (4, 5))
+    assert (empty == -1).all()
+
+
+def test_rasterize_clips_far_off_vertices():
+    """A triangle with a corner ~1e20 pixels away covers its part of the image (and returns at once)."""
+    from mcube.render.raster import rasterize
+
+    xy = np.array([[2.0, 2.0], [1e20, 2.0], [2.0, 1e20], [-1e20, -1e20]])
+    fid, _ = rasterize(xy, np.zeros(4), [[0, 1, 2]], (10, 12))
+    covered = fid >= 0
+    rr, cc = np.mgrid[0:10, 0:12]
+    assert np.array_equal(covered, (rr >= 2) & (cc >= 2))
+    fid, _ = rasterize(xy, np.zeros(4), [[3, 1, 2]], (10, 12))  # the whole image is inside
+    assert (fid == 0).all()
+
+
+def _shade_reference(fid, bary, faces, ncam, face_rgb, s, bg):
+    light = np.array([-0.35, 0.45, 0.82])
+    light /= np.linalg.norm(light)
+    half = light + [0.0, 0.0, 1.0]
+    half /= np.linalg.norm(half)
+    h, w = fid.shape[0] // s, fid.shape[1] // s
+    acc = np.zeros((h, w, 3))
+    hit = np.zeros((h, w), bool)
+    for sr in range(s):
+        for sc in range(s):
+            f = fid[sr::s, sc::s]
+            b = bary[sr::s, sc::s]
+            fv = faces[np.maximum(f, 0)]
+            nrm = np.zeros((h, w, 3))
+            for v in range(3):
+                nrm += b[..., v:v + 1] * ncam[fv[..., v]]
+            nx, ny, nz = nrm[..., 0], nrm[..., 1], nrm[..., 2]
+            norm = np.sqrt(nx * nx + ny * ny + nz * nz)
+            flat = norm < 1e-12
+            nx, ny, nz, norm = (np.where(flat, 0.0, nx), np.where(flat, 0.0, ny), np.where(flat, 1.0, nz),
+                                np.where(flat, 1.0, norm))
+            norm = np.where(nz < 0, -norm, norm)
+            nx, ny, nz = nx / norm, ny / norm, nz / norm
+            diffuse = nx * light[0] + ny * light[1] + nz * light[2]
+            diffuse = np.where(0.0 > diffuse, 0.0, diffuse)
+            x = nx * half[0] + ny * half[1] + nz * half[2]
+            x = np.where(0.0 > x, 0.0, x)
+            x2 = x * x
+            x4 = x2 * x2
+            x8 = x4 * x4
+            x16 = x8 * x8
+            spec = x8 * (x16 * x16)  # x ** 40 by squaring, as the kernel multiplies
+            lit = 0.22 + 0.78 * diffuse
+            col = face_rgb[np.maximum(f, 0)] * lit[..., None] + (60.0 * spec)[..., None]
+            col = np.where(255.0 < col, 255.0, col)
+            acc += np.where((f < 0)[..., None], np.asarray(bg, float), col)
+            hit |= f >= 0
+    out = (acc / (s * s) + 0.5).astype(np.int64)
+    same = hit & np.all(out == bg, axis=2)
+    out[same, 0] += 1
+    return out.astype(np.uint8), hit
+
+
+def test_shade_matches_numpy():
+    from mcube.render.raster import rasterize, shade
+
+    rng = np.random.default_rng(1)
+    n = 300
+    xy = rng.uniform(-2, 42, (n, 2))
+    faces = rng.integers(0, n, (250, 3))
+    fid, bary = rasterize(xy, rng.normal(size=n), faces, (40, 40))
+    ncam = rng.normal(size=(n, 3))
+    ncam[:20] = 0.0  # no direction: lit as facing the viewer
+    rgb = rng.uniform(0, 255, (len(faces), 3))
+    rgb[:5] = BACKGROUND  # covered pixels of the background's colour must still differ from it
+    for s in (1, 2):
+        out, cov = shade(fid, bary, faces, ncam, rgb, s, BACKGROUND)
+        want, want_cov = _shade_reference(fid, bary, faces, ncam, rgb, s, BACKGROUND)
+        assert np.array_equal(cov, want_cov) and np.array_equal(out, want)
+        assert not np.all(out[cov] == BACKGROUND, axis=1).any()

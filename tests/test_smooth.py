@@ -1,7 +1,8 @@
-"""Taubin lambda|mu smoothing: known behaviour on phantoms, and the numba kernel against the scipy operator.
+"""Taubin lambda|mu smoothing: known behaviour on phantoms, and the C kernels against the scipy operator.
 
-Moved here from tests/test_stages.py (issue #6), with new tests for the
-neighbour lists and the kernel's exactness and speed.
+Moved here from tests/test_stages.py (issue #6), with tests for the
+neighbour lists, the kernels' exactness and their independence of the
+number of threads.
 """
 from __future__ import annotations
 
@@ -63,10 +64,10 @@ def test_taubin_default_keeps_volume_and_fixes_terracing(terraced_sphere):
     assert abs(vol(s) / V0 - 1) < 0.01
     assert abs(vol(s) / vol(m) - 1) < 0.01
     area_err = abs(area(s) / A0 - 1)
-    assert area_err < 0.03 and area_err < raw_area_err / 3  # measured: 11.3 % -> 2.1 %
+    assert area_err < 0.03 and area_err < raw_area_err / 3  # measured (15 iterations): 12.4 % -> 1.7 %
     # radii closer to R: the staircase is flattened, not just shrunk
     rad = lambda mm: np.linalg.norm(mm.vertices - c, axis=1)
-    assert np.std(rad(s)) < 0.6 * np.std(rad(m))  # measured 0.116 vs 0.202 mm
+    assert np.std(rad(s)) < 0.6 * np.std(rad(m))  # measured 0.106 vs 0.202 mm
     assert closed_manifold(s) and np.array_equal(s.faces, m.faces)
 
 
@@ -114,7 +115,7 @@ def test_taubin_rejects_bad_parameters(terraced_sphere):
 
 
 # ----------------------------------------------------------------------------
-# the numba kernel (issue #6)
+# the C kernels (issue #6)
 # ----------------------------------------------------------------------------
 
 
@@ -161,7 +162,7 @@ def test_isolated_vertices_stay_put(terraced_sphere):
 
 @pytest.mark.shared
 def test_real_ct_kernel_equals_scipy_operator():
-    """ct-pancreas bone at iso 300 (848 k faces): the default 15 iterations, numba vs scipy."""
+    """ct-pancreas bone at iso 300 (848 k faces): the default 15 iterations, C kernels vs scipy."""
     from mcube.io.load import load_volume
 
     m = extract_surface(load_volume(shared_path("ct-pancreas", "series")), 300, inside="above", engine="fast")
@@ -170,3 +171,72 @@ def test_real_ct_kernel_equals_scipy_operator():
     got = smooth.taubin(m, 15, pass_band=0.1).vertices
     assert np.abs(got - want).max() <= 1e-12 * np.abs(m.vertices).max()
     assert abs(vol(Mesh(got, m.faces)) / vol(m) - 1) < 0.01
+
+
+def test_default_iterations_are_the_pipelines():
+    from mcube.options import DEFAULT_SMOOTH
+
+    assert smooth.DEFAULT_ITERATIONS == DEFAULT_SMOOTH
+    assert smooth.taubin.__defaults__[0] == DEFAULT_SMOOTH
+
+
+def test_neighbour_lists_edge_cases():
+    indptr, indices, boundary = smooth.neighbour_lists(np.zeros((0, 3), np.int64), 3)  # no faces
+    assert np.array_equal(indptr, [0, 0, 0, 0]) and indices.size == 0 and not boundary.any()
+    indptr, indices, boundary = smooth.neighbour_lists(np.zeros((0, 3), np.int64), 0)  # nothing at all
+    assert np.array_equal(indptr, [0]) and indices.size == 0 and boundary.size == 0
+    indptr, indices, boundary = smooth.neighbour_lists([[2, 0, 1]], 4)  # one face, one isolated vertex
+    assert np.array_equal(indptr, [0, 2, 4, 6, 6]) and np.array_equal(indices, [1, 2, 0, 2, 0, 1])
+    assert np.array_equal(boundary, [True, True, True, False])
+    # a degenerate face (self-neighbour) and a vertex of degree > 32 (the long-row sort)
+    n = 40
+    fan = np.array([[0, i, i + 1] for i in range(1, n)] + [[0, n, 1], [5, 5, 6]])
+    indptr, indices, boundary = smooth.neighbour_lists(fan, n + 1)
+    A = smooth._edge_counts(fan, n + 1)
+    A.sort_indices()
+    assert np.array_equal(indptr, A.indptr) and np.array_equal(indices, A.indices)
+    assert np.array_equal(boundary, smooth.boundary_vertex_mask(fan, n + 1, A))
+    assert indptr[1] - indptr[0] == n and 5 in indices[indptr[5]:indptr[6]]
+
+
+def test_one_face_and_huge_coordinates():
+    # An open triangle: every vertex is on the rim, so nothing moves when it is held.
+    tri = Mesh(np.array([[1e15, 0.0, 0.0], [1e15 + 3.0, 0.0, 0.0], [1e15, 4.0, 1.0]]), np.array([[0, 1, 2]]))
+    assert np.array_equal(smooth.taubin(tri, 5).vertices, tri.vertices)
+    free = smooth.taubin(tri, 5, fix_boundary=False)
+    want = scipy_taubin(tri, 5, 0.5, smooth.mu_from_pass_band(0.5, 0.1), fix_boundary=False)
+    assert np.abs(free.vertices - want).max() <= 1e-12 * 1e15
+    # a far-off closed mesh: the same moves as at the origin, to the digits the offset leaves
+    m = _tetra()
+    far = Mesh(m.vertices + 1e9, m.faces)
+    assert np.abs(smooth.taubin(far, 3).vertices - 1e9 - smooth.taubin(m, 3).vertices).max() < 1e-5
+
+
+def _tetra() -> Mesh:
+    v = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    return Mesh(v, f)
+
+
+def test_taubin_does_not_depend_on_the_thread_count(terraced_sphere, monkeypatch):
+    from mcube import native
+
+    m = terraced_sphere[0]
+    runs = []
+    try:
+        for n_threads, chunk in ((1, 1 << 40), (2, 64), (3, 7)):
+            native.set_threads(n_threads)
+            monkeypatch.setattr(smooth, "_MIN_CHUNK", chunk)
+            runs.append(smooth.taubin(m, 15).vertices)
+    finally:
+        native.set_threads(None)
+    assert all(np.array_equal(r, runs[0]) for r in runs[1:])
+
+
+def test_taubin_recomputes_normals_when_the_input_had_them(terraced_sphere):
+    from mcube.mesh.normals import vertex_normals
+
+    m = terraced_sphere[0]
+    s = smooth.taubin(m.copy_with(normals=vertex_normals(m.vertices, m.faces)), 2)
+    assert np.array_equal(s.normals, vertex_normals(s.vertices, s.faces))
+    assert smooth.taubin(m, 2).normals is None

@@ -200,3 +200,95 @@ def test_compiled_any_corner_and_grow_match_numpy():
     assert np.array_equal(out, grown) and not np.array_equal(out, mask)
     assert np.array_equal(mask, before)  # (the input is not changed in place)
     assert np.array_equal(topology.grow(mask, f.astype(np.int32), 2), grown)
+
+
+# ----------------------------------------------------------------------------
+# the C kernels of the cleanup against plain numpy
+# ----------------------------------------------------------------------------
+
+
+def _random_soup(rng, nv=300, nf=900, scale=10.0, offset=0.0):
+    V = rng.normal(scale=scale, size=(nv, 3)) + offset
+    F = rng.integers(0, nv, size=(nf, 3))
+    F[:20, 1] = F[:20, 0]  # index-degenerate faces
+    V[F[20:30, 2]] = (V[F[20:30, 0]] + V[F[20:30, 1]]) / 2  # collinear (zero-area) faces
+    return V, F
+
+
+@pytest.mark.parametrize("offset", [0.0, 1e9])
+def test_component_volumes_match_numpy(offset):
+    rng = np.random.default_rng(7)
+    V, F = _random_soup(rng, offset=offset)
+    n = 6
+    lab = rng.integers(0, n - 1, size=F.shape[0])  # the last component has no face
+    want = np.zeros(n)
+    for q in range(n - 1):
+        f = F[lab == q]
+        c = V[f].reshape(-1, 3).mean(axis=0)
+        a, b, d = V[f[:, 0]] - c, V[f[:, 1]] - c, V[f[:, 2]] - c
+        want[q] = np.einsum("ij,ij->i", a, np.cross(b, d)).sum() / 6
+    got = clean.component_volumes(V, F, lab, n)
+    # 1e9 mm from the origin the coordinates carry ~1e-7 mm: centred, the volumes keep ~6 digits
+    # (uncentred triple products would be off by ~1e11 mm³)
+    rtol = 1e-9 if offset == 0 else 1e-5
+    assert np.allclose(got, want, rtol=rtol, atol=rtol * np.abs(want).max()) and got[-1] == 0.0
+    assert clean.component_volumes(V, F[:0], lab[:0], 0).size == 0
+    one = clean.component_volumes(V, F[40:41], np.zeros(1, np.int64), 1)  # a lone triangle: its cone from its centroid
+    assert one[0] == pytest.approx(0.0, abs=1e-9 * (1 + offset))
+
+
+def _crossings_reference(P, V, F, axis):
+    """Brute force over every point and triangle, the same strict-inside rule."""
+    u, v = (axis + 1) % 3, (axis + 2) % 3
+    count = np.zeros(len(P), np.int64)
+    for i, j, k in F:
+        a, b, c = V[i], V[j], V[k]
+        area = (b[u] - a[u]) * (c[v] - a[v]) - (b[v] - a[v]) * (c[u] - a[u])
+        if area == 0.0:
+            continue
+        pu, pv = P[:, u], P[:, v]
+        e0 = (b[u] - a[u]) * (pv - a[v]) - (b[v] - a[v]) * (pu - a[u])
+        e1 = (c[u] - b[u]) * (pv - b[v]) - (c[v] - b[v]) * (pu - b[u])
+        e2 = (a[u] - c[u]) * (pv - c[v]) - (a[v] - c[v]) * (pu - c[u])
+        inside = ((e0 > 0) & (e1 > 0) & (e2 > 0)) | ((e0 < 0) & (e1 < 0) & (e2 < 0))
+        w = (e1 * a[axis] + e2 * b[axis] + e0 * c[axis]) / area
+        count += inside & (w > P[:, axis])
+    return count
+
+
+def test_ray_crossings_match_brute_force():
+    rng = np.random.default_rng(11)
+    V, F = _random_soup(rng, nv=200, nf=400)
+    P = rng.normal(scale=8.0, size=(500, 3))
+    P[:50, 1] = np.round(P[:50, 1])  # ties in the sorted coordinate
+    V[:40, 1] = np.round(V[:40, 1])
+    for ax in range(3):
+        assert np.array_equal(clean.ray_crossings(P, V, F, ax), _crossings_reference(P, V, F, ax))
+    assert clean.ray_crossings(P[:0], V, F, 0).size == 0
+    assert not clean.ray_crossings(P, V, F[:0], 2).any()
+    assert not clean.points_inside(P[:0], V, F).size
+
+
+def test_shell_stats_match_numpy():
+    rng = np.random.default_rng(5)
+    V, F = _random_soup(rng)
+    F[100:110] = F[100]  # equal areas: the lowest face index wins
+    n = 5
+    lab = np.sort(rng.integers(0, n, size=F.shape[0]))
+    lab[100:110] = lab[100]
+    lo, hi, first = clean._shell_stats(V, F, lab, n)
+    corners = V[F]
+    want_lo, want_hi = np.full((n, 3), np.inf), np.full((n, 3), -np.inf)
+    np.minimum.at(want_lo, lab, corners.min(axis=1))
+    np.maximum.at(want_hi, lab, corners.max(axis=1))
+    cr = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    area = np.einsum("ij,ij->i", cr, cr)
+    order = np.lexsort((-area, lab))
+    want_first = order[np.searchsorted(lab[order], np.arange(n))]
+    assert np.array_equal(lo, want_lo) and np.array_equal(hi, want_hi) and np.array_equal(first, want_first)
+    # a component of ten copies of its largest face: the first copy
+    big = np.full(F.shape[0], 0)
+    F2 = np.vstack([F[:5], np.repeat(F[5:6] * 0 + [[0, 1, 2]], 10, axis=0)])
+    V2 = V.copy()
+    V2[:3] = [[0, 0, 0], [100, 0, 0], [0, 100, 0]]
+    assert clean._shell_stats(V2, F2, big[:len(F2)], 1)[2][0] == 5

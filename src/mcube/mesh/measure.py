@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..model import Mesh
+from ..native import F64, I64, f64, i64, kernel
 from .topology import extent
 
 
@@ -12,39 +13,19 @@ def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
 
     Coordinates are taken relative to the centroid first: patient-space meshes
     sit hundreds of mm from the origin, and the triple products would
-    otherwise lose digits to cancellation. One compiled pass (every stage
+    otherwise lose digits to cancellation. One C pass (every stage
     record of a million-face mesh calls this; numpy needed 3 gathers, a cross
     product and 70 MB of temporaries for it).
     """
     if faces.size == 0:
         return 0.0
     v = np.ascontiguousarray(vertices, dtype=np.float64)
-    f = np.ascontiguousarray(faces, dtype=np.int64)
+    f = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
     o = np.array([v[:, k].mean() for k in range(3)])  # column by column: 5x faster than mean(axis=0)
-    return float(_kernels()[0](v, f, o) / 6.0)
+    return float(_six_volume(v, f, f.shape[0], o) / 6.0)
 
 
-_KERNELS = None
-
-
-def _kernels():
-    global _KERNELS
-    if _KERNELS is None:
-        from .._numba import njit
-
-        @njit(cache=True, nogil=True)
-        def six_volume(V, F, o):  # pragma: no cover - compiled
-            acc = 0.0
-            for t in range(F.shape[0]):
-                a, b, c = F[t, 0], F[t, 1], F[t, 2]
-                ax, ay, az = V[a, 0] - o[0], V[a, 1] - o[1], V[a, 2] - o[2]
-                bx, by, bz = V[b, 0] - o[0], V[b, 1] - o[1], V[b, 2] - o[2]
-                cx, cy, cz = V[c, 0] - o[0], V[c, 1] - o[1], V[c, 2] - o[2]
-                acc += ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)
-            return acc
-
-        _KERNELS = (six_volume,)
-    return _KERNELS
+_six_volume = kernel("six_volume", [F64, I64, i64, F64], f64)
 
 
 def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -5,12 +5,16 @@ central differences of the voxel values at the grid points, interpolated
 trilinearly to each vertex, mapped to world space and oriented outward. They
 follow the underlying anatomy rather than the facets, which shades smoother
 previews and gives renderers better lighting on decimated meshes.
+
+Mesh normals are defined once, here (:func:`vertex_normals`); smoothing,
+the guard and any stage that moves vertices recompute normals through it.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from ..model import Mesh, Volume
+from ..native import F64, I64, i64, kernel
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -18,43 +22,39 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.where(n > 0, n, 1.0)
 
 
+_area_weighted = kernel("area_weighted_normals", [F64, I64, i64, F64])
+_unit_rows = kernel("unit_rows", [F64, i64])
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (outward for outward winding).
+
+    Each vertex sums the cross products (twice the area times the unit
+    normal) of its faces, in face order, and the sums are scaled to unit
+    length: two C passes, giving the numbers of numpy's cross product,
+    bincounts and ``linalg.norm`` (which took 62 ms on 424 k faces). A vertex without a usable direction (no face, faces of zero
+    area, or a NaN sum: a non-finite vertex nearby) gets the zero vector.
+
+    Parameters
+    ----------
+    vertices : (N, 3) array of float
+    faces : (M, 3) array of int
+
+    Returns
+    -------
+    (N, 3) float64
+    """
+    v = np.ascontiguousarray(vertices, dtype=np.float64).reshape(-1, 3)
+    f = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
+    vn = np.zeros_like(v)
+    _area_weighted(v, f, f.shape[0], vn)
+    _unit_rows(vn, vn.shape[0])
+    return vn
+
+
 def mesh_normals(mesh: Mesh) -> np.ndarray:
-    """Area-weighted average of incident face normals (outward for outward winding)."""
-    v = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
-    f = np.ascontiguousarray(mesh.faces, dtype=np.int64)
-    return _unit(_area_weighted_kernel()(v, f))
-
-
-_KERNEL = None
-
-
-def _area_weighted_kernel():
-    # One compiled pass (numpy's cross product and three bincounts over
-    # repeated weights took 62 ms on 424 k faces); the sums run in face order,
-    # as bincount's did.
-    global _KERNEL
-    if _KERNEL is None:
-        from .._numba import njit
-
-        @njit(cache=True, nogil=True)
-        def area_weighted(V, F):  # pragma: no cover - compiled
-            out = np.zeros((V.shape[0], 3))
-            for t in range(F.shape[0]):
-                a, b, c = F[t, 0], F[t, 1], F[t, 2]
-                ux, uy, uz = V[b, 0] - V[a, 0], V[b, 1] - V[a, 1], V[b, 2] - V[a, 2]
-                wx, wy, wz = V[c, 0] - V[a, 0], V[c, 1] - V[a, 1], V[c, 2] - V[a, 2]
-                nx = uy * wz - uz * wy  # length = 2 * area
-                ny = uz * wx - ux * wz
-                nz = ux * wy - uy * wx
-                for q in range(3):
-                    i = F[t, q]
-                    out[i, 0] += nx
-                    out[i, 1] += ny
-                    out[i, 2] += nz
-            return out
-
-        _KERNEL = area_weighted
-    return _KERNEL
+    """Area-weighted average of incident face normals (outward for outward winding): :func:`vertex_normals`."""
+    return vertex_normals(mesh.vertices, mesh.faces)
 
 
 def gradient_normals(mesh: Mesh, volume: Volume, *, inside: str = "above", margin: int = 2) -> np.ndarray:

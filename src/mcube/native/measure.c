@@ -1,4 +1,6 @@
 /* Whole-mesh sums in one pass: signed volume and area-weighted vertex normals. */
+#include <math.h>
+
 #include "mcube_native.h"
 
 /* Six times the signed volume enclosed by triangles F (nf x 3) over vertices V,
@@ -31,6 +33,24 @@ MC_EXPORT void area_weighted_normals(const double *V, const i64 *F, i64 nf, doub
             o[0] += nx;
             o[1] += ny;
             o[2] += nz;
+        }
+    }
+}
+
+/* Scale each row of v (n x 3) to unit length, in place: v / sqrt((x*x + y*y) + z*z),
+ * numpy.linalg.norm's sum order; a row whose length is not positive (zero, or
+ * NaN) becomes the zero vector. */
+MC_EXPORT void unit_rows(double *v, i64 n)
+{
+    for (i64 i = 0; i < n; i++) {
+        double *r = v + 3 * i;
+        double ln = sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2]);
+        if (ln > 0) {
+            r[0] = r[0] / ln;
+            r[1] = r[1] / ln;
+            r[2] = r[2] / ln;
+        } else {
+            r[0] = r[1] = r[2] = 0.0;
         }
     }
 }

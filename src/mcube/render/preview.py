@@ -1,10 +1,12 @@
 """Offscreen previews: orthographic views of meshes in patient space, as a PNG.
 
-No display, GPU or OpenGL: a z-buffer rasteriser compiled with numba (loops
-per triangle and pixel centre), per-pixel interpolated vertex normals (Phong
-shading with a headlight), 2x2 supersampling, and Pillow for the text. A
-1.3 M-face mesh renders three 400x356 views in about 2 s on one core (vertex
-normals 0.7 s of it); beyond 3 M faces a decimated copy is drawn.
+No display, GPU or OpenGL: a z-buffer rasteriser in C (loops per triangle
+and pixel centre, :mod:`mcube.render.raster`), per-pixel interpolated vertex
+normals (Phong shading with a headlight), 2x2 supersampling, and Pillow for
+the text; this module lays out the views, the labels and the footer. An
+848 k-face mesh renders three 400x356 views in about 0.5 CPU-seconds (the
+rasteriser a quarter of it); beyond :data:`MAX_PREVIEW_FACES` a copy
+decimated by mcube's own decimator is drawn.
 
 Views are named by where the viewer stands, in LPS patient space
 (x = patient left, y = posterior, z = superior)::
@@ -36,10 +38,10 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-from .._numba import njit
 
 from ..errors import EmptyResultError, UsageError
 from ..model import Mesh
+from .raster import rasterize, shade  # noqa: F401  (rasterize: re-exported)
 
 #: Viewer's right and up directions (unit LPS vectors); toward the viewer is right x up.
 VIEWS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
@@ -58,8 +60,11 @@ TEXT = (225, 228, 232)
 SCALE_BAR = (240, 240, 240)
 #: Sub-samples per pixel side. 2 removes most jaggies for 4x the fill cost.
 SUPERSAMPLE = 2
-#: Above this many faces the preview renders a decimated copy (speed only).
-MAX_PREVIEW_FACES = 3_000_000
+#: Above this many faces the preview renders a decimated copy. Drawing costs
+#: less than decimating at every size measured (4 M faces: 1.8 CPU-s and
+#: 0.7 GB drawn whole, 5.3 s and 1 GB decimated to 3 M first), so this only
+#: bounds the memory of giant inputs (12 M faces drawn whole: 1.7 GB).
+MAX_PREVIEW_FACES = 12_000_000
 
 
 @dataclass
@@ -140,149 +145,23 @@ def _vertex_normals(m: Mesh) -> np.ndarray:
 
 
 def _reduce_for_preview(meshes: list[Mesh]) -> list[Mesh]:
-    """Decimate proportionally when the total is beyond what renders in seconds."""
+    """Decimate proportionally when the total is beyond :data:`MAX_PREVIEW_FACES` (a memory bound).
+
+    mcube's own quadric decimator (:func:`mcube.stages.decimate.decimate`),
+    without its final defect count: a preview needs the shape, not a
+    print-ready mesh.
+    """
     total = sum(m.n_faces for m in meshes)
     if total <= MAX_PREVIEW_FACES:
         return meshes
-    try:
-        import fast_simplification
-    except ImportError:
-        return meshes
+    from ..stages.decimate import decimate
+
     keep = MAX_PREVIEW_FACES / total
     out = []
     for m in meshes:
-        v, f = fast_simplification.simplify(m.vertices.astype(np.float32), m.faces.astype(np.int32), 1.0 - keep)
-        out.append(m.copy_with(vertices=v, faces=f, normals=None))
+        target = max(4, int(m.n_faces * keep))
+        out.append(decimate(m, target_faces=target, verify=False).mesh if m.n_faces > target else m)
     return out
-
-
-# ----------------------------------------------------------------- rasteriser
-# numba kernels: compiled on first use and cached on disk. Loops per triangle
-# and pixel are ~20x faster than the equivalent batched NumPy (measured: 1.3 M
-# faces, 3 views at 2x2 supersampling, 10 s in NumPy).
-@njit(cache=True, nogil=True)
-def _raster_kernel(xy, depth, faces, h, w, zbuf, fid, bary):  # pragma: no cover - compiled
-    eps = -1e-9
-    for f in range(faces.shape[0]):
-        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-        x0, y0, x1, y1, x2, y2 = xy[a, 0], xy[a, 1], xy[b, 0], xy[b, 1], xy[c, 0], xy[c, 1]
-        area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
-        if not abs(area) > 1e-12:  # also false for NaN
-            continue
-        inv = 1.0 / area
-        cmin = max(int(math.ceil(min(x0, x1, x2))), 0)
-        cmax = min(int(math.floor(max(x0, x1, x2))), w - 1)
-        rmin = max(int(math.ceil(min(y0, y1, y2))), 0)
-        rmax = min(int(math.floor(max(y0, y1, y2))), h - 1)
-        z0, z1, z2 = depth[a], depth[b], depth[c]
-        for r in range(rmin, rmax + 1):
-            dy = r - y0
-            for col in range(cmin, cmax + 1):
-                dx = col - x0
-                w1 = (dx * (y2 - y0) - dy * (x2 - x0)) * inv
-                w2 = (dy * (x1 - x0) - dx * (y1 - y0)) * inv
-                w0 = 1.0 - w1 - w2
-                # A hair of tolerance: a centre exactly on a shared edge is never lost to rounding.
-                if w0 >= eps and w1 >= eps and w2 >= eps:
-                    z = w0 * z0 + w1 * z1 + w2 * z2
-                    k = r * w + col
-                    if z > zbuf[k]:
-                        zbuf[k] = z
-                        fid[k] = f
-                        bary[k, 0] = w0
-                        bary[k, 1] = w1
-                        bary[k, 2] = w2
-
-
-@njit(cache=True, nogil=True)
-def _shade_kernel(fid, bary, faces, ncam, face_rgb, light, half, bg, s, out, cov):  # pragma: no cover - compiled
-    """Shade every sub-sample and average each s x s block into one output pixel."""
-    h, w = out.shape[0], out.shape[1]
-    ws = w * s
-    for r in range(h):
-        for col in range(w):
-            acc0 = acc1 = acc2 = 0.0
-            hit = False
-            for sr in range(s):
-                for sc in range(s):
-                    k = (r * s + sr) * ws + col * s + sc
-                    f = fid[k]
-                    if f < 0:
-                        acc0 += bg[0]
-                        acc1 += bg[1]
-                        acc2 += bg[2]
-                        continue
-                    hit = True
-                    nx = ny = nz = 0.0
-                    for v in range(3):
-                        wv = bary[k, v]
-                        vi = faces[f, v]
-                        nx += wv * ncam[vi, 0]
-                        ny += wv * ncam[vi, 1]
-                        nz += wv * ncam[vi, 2]
-                    norm = math.sqrt(nx * nx + ny * ny + nz * nz)
-                    if norm < 1e-12:
-                        nx, ny, nz, norm = 0.0, 0.0, 1.0, 1.0
-                    if nz < 0:  # two-sided: the inside of an open surface is lit like its outside
-                        norm = -norm
-                    nx, ny, nz = nx / norm, ny / norm, nz / norm
-                    diffuse = max(nx * light[0] + ny * light[1] + nz * light[2], 0.0)
-                    spec = max(nx * half[0] + ny * half[1] + nz * half[2], 0.0) ** 40
-                    lit = 0.22 + 0.78 * diffuse
-                    acc0 += min(face_rgb[f, 0] * lit + 60.0 * spec, 255.0)
-                    acc1 += min(face_rgb[f, 1] * lit + 60.0 * spec, 255.0)
-                    acc2 += min(face_rgb[f, 2] * lit + 60.0 * spec, 255.0)
-            n = s * s
-            c0 = int(acc0 / n + 0.5)
-            c1 = int(acc1 / n + 0.5)
-            c2 = int(acc2 / n + 0.5)
-            if hit and c0 == bg[0] and c1 == bg[1] and c2 == bg[2]:
-                c0 += 1  # a covered pixel must never read as background: silhouettes are measured on it
-            out[r, col, 0], out[r, col, 1], out[r, col, 2] = c0, c1, c2
-            cov[r, col] = hit
-
-
-def rasterize(xy: np.ndarray, depth: np.ndarray, faces: np.ndarray, shape: tuple[int, int]):
-    """Z-buffer triangles onto pixel centres.
-
-    Parameters
-    ----------
-    xy : ndarray (N, 2)
-        Vertex positions in pixels (col, row); pixel centres are integers.
-    depth : ndarray (N,)
-        Larger is nearer the viewer.
-    faces : ndarray (M, 3)
-    shape : (height, width)
-
-    Returns
-    -------
-    face_id : ndarray (H, W) int64
-        Nearest face covering each pixel centre, -1 where none.
-    bary : ndarray (H, W, 3) float64
-        Barycentric weights of that face's vertices at the centre.
-    """
-    h, w = int(shape[0]), int(shape[1])
-    zbuf = np.full(h * w, -np.inf)
-    fid = np.full(h * w, -1, dtype=np.int64)
-    bary = np.zeros((h * w, 3))
-    _raster_kernel(np.ascontiguousarray(xy, dtype=np.float64), np.ascontiguousarray(depth, dtype=np.float64),
-                   np.ascontiguousarray(faces, dtype=np.int64), h, w, zbuf, fid, bary)
-    return fid.reshape(h, w), bary.reshape(h, w, 3)
-
-
-def _shade(fid, bary, faces, normals_cam, face_rgb, s: int) -> tuple[np.ndarray, np.ndarray]:
-    """uint8 RGB image (H/s, W/s, 3) and its coverage mask from the sub-sample buffers."""
-    # Camera axes (right, up, toward viewer): a headlight from the upper left.
-    light = np.array([-0.35, 0.45, 0.82])
-    light /= np.linalg.norm(light)
-    half = light + [0.0, 0.0, 1.0]
-    half /= np.linalg.norm(half)
-    h, w = fid.shape[0] // s, fid.shape[1] // s
-    out = np.empty((h, w, 3), dtype=np.uint8)
-    cov = np.empty((h, w), dtype=np.bool_)
-    _shade_kernel(fid.reshape(-1), bary.reshape(-1, 3), faces, np.ascontiguousarray(normals_cam), face_rgb,
-                  light, half, np.asarray(BACKGROUND, dtype=np.int64), s, out, cov)
-    return out, cov
 
 
 # --------------------------------------------------------------------- layout
@@ -425,7 +304,7 @@ def render_image(meshes, *, size: tuple[int, int] = (1200, 420), views: Sequence
         row = ((vl.center_px[1] - y0) - d @ vl.up / layout.mm_per_px + 0.5) * s - 0.5
         fid, bary = rasterize(np.stack([col, row], 1), d @ toward, faces, ((y1 - y0) * s, (x1 - x0) * s))
         ncam = np.stack([normals @ vl.right, normals @ vl.up, normals @ toward], axis=1)
-        out, _ = _shade(fid, bary, faces, ncam, face_rgb, s)
+        out, _ = shade(fid, bary, faces, ncam, face_rgb, s, BACKGROUND)
         canvas[y0:y1, x0:x1] = out
 
     image = Image.fromarray(canvas, "RGB")

@@ -1,7 +1,8 @@
 """Component cleanup and degenerate-face repair.
 
 Components are found on the vertex graph (:func:`mcube.mesh.topology.face_components`)
-and measured with one vectorised signed-volume sum per component. A
+and measured in C passes over the faces (signed volume about each
+component's centroid, bounding box, largest face; src/mcube/native/clean.c). A
 component with negative signed volume is the inner wall of a hollow object -
 the marrow cavity of a bone, a sinus inside the skull: its triangles face
 into the cavity. It is never judged on its own: it is grouped with the
@@ -13,12 +14,14 @@ its marrow wall and removing specks never fills a cavity.
 """
 from __future__ import annotations
 
+import ctypes
 import logging
 
 import numpy as np
 
 from ..errors import UsageError
 from ..model import Mesh
+from ..native import F64, I64, i64, kernel
 from ..mesh.topology import face_components, largest_span
 
 log = logging.getLogger("mcube")
@@ -34,91 +37,41 @@ def component_volumes(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarra
 
     Each component's triple products are taken about its own centroid, so a
     small speck far from the origin keeps its digits (and an open component's
-    value does not depend on where the patient origin happens to be). One
-    compiled pass for the centroids, one for the volumes: 5 ms for 848 k
-    faces, where the vectorised version took 0.2 s and 60 MB of temporaries.
+    value does not depend on where the patient origin happens to be). One C
+    pass for the centroids, one for the volumes: a few ms for 848 k faces,
+    where the vectorised version took 0.2 s and 60 MB of temporaries.
     """
-    from .._numba import njit
-
-    global _component_volumes_jit
-    if _component_volumes_jit is None:
-        _component_volumes_jit = njit(cache=True, nogil=True)(_component_volumes_kernel)
-    return _component_volumes_jit(np.ascontiguousarray(vertices, dtype=np.float64),
-                                  np.ascontiguousarray(faces, dtype=np.int64),
-                                  np.ascontiguousarray(labels, dtype=np.int64), int(n))
-
-
-_component_volumes_jit = None
+    n = int(n)
+    vol = np.empty(n, dtype=np.float64)
+    f = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
+    if _volumes(np.ascontiguousarray(vertices, dtype=np.float64), f, f.shape[0],
+                np.ascontiguousarray(labels, dtype=np.int64), n, vol):
+        raise MemoryError("component volumes: out of memory")
+    return vol
 
 
-def _component_volumes_kernel(V, F, lab, n):  # pragma: no cover - compiled
-    c = np.zeros((n, 3))
-    w = np.zeros(n)
-    for t in range(F.shape[0]):
-        q = lab[t]
-        w[q] += 3.0
-        for k in range(3):
-            c[q, k] += V[F[t, 0], k] + V[F[t, 1], k] + V[F[t, 2], k]
-    for q in range(n):
-        if w[q] > 0:
-            for k in range(3):
-                c[q, k] /= w[q]
-    vol = np.zeros(n)
-    for t in range(F.shape[0]):
-        q = lab[t]
-        ax, ay, az = V[F[t, 0], 0] - c[q, 0], V[F[t, 0], 1] - c[q, 1], V[F[t, 0], 2] - c[q, 2]
-        bx, by, bz = V[F[t, 1], 0] - c[q, 0], V[F[t, 1], 1] - c[q, 1], V[F[t, 1], 2] - c[q, 2]
-        dx, dy, dz = V[F[t, 2], 0] - c[q, 0], V[F[t, 2], 1] - c[q, 1], V[F[t, 2], 2] - c[q, 2]
-        vol[q] += ax * (by * dz - bz * dy) + ay * (bz * dx - bx * dz) + az * (bx * dy - by * dx)
-    return vol / 6.0
+_volumes = kernel("clean_component_volumes", [F64, I64, i64, I64, i64, F64], ctypes.c_int)
+_parity = kernel("clean_ray_parity", [F64, i64, I64, F64, F64, I64, i64, i64, I64])
 
 
-def _ray_parity_kernel(Q, V, F, axis):  # pragma: no cover - compiled
-    """Crossings of the ray from each point of ``Q`` along +``axis`` with triangles ``F``.
+def ray_crossings(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, axis: int) -> np.ndarray:
+    """Crossings of the ray from each point along +``axis`` with the triangles ``faces``.
 
     Triangles are projected on the plane normal to ``axis``; a point strictly
-    inside a projection counts a crossing when the triangle lies ahead of it.
-    Queries are sorted by their first in-plane coordinate so each triangle
-    only visits the queries within its extent.
+    inside a projection counts a crossing when the triangle lies ahead of it
+    (edge-on triangles count nothing: their neighbours carry the crossing).
+    The queries are sorted by their first in-plane coordinate so each
+    triangle only visits the queries within its extent (C kernel).
     """
-    u_ax = (axis + 1) % 3
-    v_ax = (axis + 2) % 3
-    nq = Q.shape[0]
-    order = np.argsort(Q[:, u_ax])
-    qu = Q[order, u_ax]
-    count = np.zeros(nq, np.int64)
-    for f in range(F.shape[0]):
-        i, j, k = F[f, 0], F[f, 1], F[f, 2]
-        au, av, aw = V[i, u_ax], V[i, v_ax], V[i, axis]
-        bu, bv, bw = V[j, u_ax], V[j, v_ax], V[j, axis]
-        cu, cv, cw = V[k, u_ax], V[k, v_ax], V[k, axis]
-        area = (bu - au) * (cv - av) - (bv - av) * (cu - au)
-        if area == 0.0:
-            continue  # edge-on: the neighbours carry the crossing
-        umin = min(au, min(bu, cu))
-        umax = max(au, max(bu, cu))
-        vmin = min(av, min(bv, cv))
-        vmax = max(av, max(bv, cv))
-        lo = np.searchsorted(qu, umin)
-        hi = np.searchsorted(qu, umax, side="right")
-        for r in range(lo, hi):
-            q = order[r]
-            pv = Q[q, v_ax]
-            if pv < vmin or pv > vmax:
-                continue
-            pu = Q[q, u_ax]
-            e0 = (bu - au) * (pv - av) - (bv - av) * (pu - au)
-            e1 = (cu - bu) * (pv - bv) - (cv - bv) * (pu - bu)
-            e2 = (au - cu) * (pv - cv) - (av - cv) * (pu - cu)
-            if (e0 > 0 and e1 > 0 and e2 > 0) or (e0 < 0 and e1 < 0 and e2 < 0):
-                # barycentric weights: e1 for a, e2 for b, e0 for c
-                w = (e1 * aw + e2 * bw + e0 * cw) / area
-                if w > Q[q, axis]:
-                    count[q] += 1
+    P = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    V = np.ascontiguousarray(vertices, dtype=np.float64)
+    F = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
+    axis = int(axis)
+    order = np.argsort(P[:, (axis + 1) % 3], kind="stable")
+    qu = np.ascontiguousarray(P[order, (axis + 1) % 3])
+    count = np.zeros(P.shape[0], dtype=np.int64)
+    _parity(P, P.shape[0], order, qu, V, F, F.shape[0], axis, count)
     return count
-
-
-_PARITY = None
 
 
 def points_inside(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -128,29 +81,28 @@ def points_inside(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -
     edge (possible on the axis-aligned geometry of marching cubes) cannot
     flip the answer on its own.
     """
-    global _PARITY
-    if _PARITY is None:
-        from .._numba import numba
-
-        _PARITY = numba.njit(cache=True, nogil=True)(_ray_parity_kernel)
     P = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
     if P.shape[0] == 0 or faces.shape[0] == 0:
         return np.zeros(P.shape[0], dtype=bool)
     V = np.ascontiguousarray(vertices, dtype=np.float64)
     F = np.ascontiguousarray(faces, dtype=np.int64)
-    votes = sum((_PARITY(P, V, F, ax) & 1) for ax in range(3))
+    votes = sum((ray_crossings(P, V, F, ax) & 1) for ax in range(3))
     return votes >= 2
 
 
-def _bboxes(vertices, faces, labels, n):
-    corners = vertices[faces]
-    fmin = corners.min(axis=1)
-    fmax = corners.max(axis=1)
+def _shell_stats(vertices, faces, labels, n):
+    """Per component: bounding box (lo, hi) and its face of largest area (ties: the lowest index)."""
     lo = np.full((n, 3), np.inf)
     hi = np.full((n, 3), -np.inf)
-    np.minimum.at(lo, labels, fmin)
-    np.maximum.at(hi, labels, fmax)
-    return lo, hi
+    first = np.full(n, -1, dtype=np.int64)
+    best = np.zeros(n)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    _shell_stats_c(np.ascontiguousarray(vertices, dtype=np.float64), f, f.shape[0],
+                   np.ascontiguousarray(labels, dtype=np.int64), lo, hi, first, best)
+    return lo, hi, first
+
+
+_shell_stats_c = kernel("clean_shell_stats", [F64, I64, i64, I64, F64, F64, I64, F64])
 
 
 def shell_parents(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, volumes: np.ndarray) -> np.ndarray:
@@ -167,15 +119,10 @@ def shell_parents(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, v
     pos = np.flatnonzero(volumes > 0)
     if neg.size == 0 or pos.size == 0:
         return parent
-    lo, hi = _bboxes(vertices, faces, labels, n)
     # One query point per cavity: the centroid of its largest face (on the
     # cavity wall, strictly inside the enclosing shell).
-    v = vertices
-    cr = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
-    area = np.einsum("ij,ij->i", cr, cr)
-    order = np.lexsort((-area, labels))
-    first = order[np.searchsorted(labels[order], np.arange(n))]
-    q_all = v[faces[first]].mean(axis=1)
+    lo, hi, first = _shell_stats(vertices, faces, labels, n)
+    q_all = vertices[faces[first]].mean(axis=1)
     # Candidate pairs: positive shell whose box holds the cavity's box and is bigger.
     face_order = np.argsort(labels, kind="stable")
     starts = np.searchsorted(labels[face_order], np.arange(n + 1))

@@ -233,7 +233,7 @@ def splice(source: Mesh, out: Mesh, vertex_map: np.ndarray, region: np.ndarray, 
     V = V[used]
     normals = None
     if out.normals is not None:
-        from .decimate import vertex_normals
+        from ..mesh.normals import vertex_normals
 
         normals = vertex_normals(V, F)
     return _Splice(out.copy_with(vertices=V, faces=F, normals=normals), vm, changed, kept_faces, split)
