@@ -639,13 +639,6 @@ def _normals_like(mesh: Mesh, V: np.ndarray, F: np.ndarray):
     """Recompute per-vertex normals only when the input carried them."""
     if mesh.normals is None:
         return None
+    from ..mesh.normals import vertex_normals
+
     return vertex_normals(V, F)
-
-
-def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (outward for an outward mesh)."""
-    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    idx = F.ravel()
-    vn = np.stack([np.bincount(idx, weights=np.repeat(fn[:, c], 3), minlength=V.shape[0]) for c in range(3)], 1)
-    ln = np.linalg.norm(vn, axis=1, keepdims=True)
-    return np.divide(vn, ln, out=np.zeros_like(vn), where=ln > 0)

@@ -157,6 +157,7 @@ def _shell(volume: Volume, wall_mm: float, *, level, inside, label, min_cavity_m
     from scipy import ndimage
 
     from .extract import _inside_mask, extract_surface, resolve_iso, tie_free_level
+    from .smooth import taubin
 
     wall = float(wall_mm)
     if not np.isfinite(wall) or wall <= 0:
@@ -222,7 +223,9 @@ def _shell(volume: Volume, wall_mm: float, *, level, inside, label, min_cavity_m
     reach = wall + hmax + diag
     depth = bounded_depth(m, spacing, reach + hmax)
     inner_band = m & (depth >= wall - hmax - diag) & (depth <= reach)
-    ref = _taubin(outer.vertices, outer.faces) if binary else outer.vertices
+    # (the pipeline's own Taubin filter, 20 iterations: a binary-mask sphere's
+    # mean wall came out at 2.00 mm for 2 asked, against 1.87 from the raw surface)
+    ref = taubin(outer, 20, lamb=0.5, mu=-0.53).vertices if binary else outer.vertices
     idx = np.flatnonzero(inner_band)
     si = _signed_distances(idx, m, affine, ref, outer.faces)
     # c = 2 voxels: both ends of every grid edge crossing the inner face stay
@@ -272,31 +275,6 @@ def _signed_distances(idx, m, affine, vertices, faces) -> np.ndarray:
         d = point_mesh_distance(world, vertices, faces)
         out[b0:b0 + _BATCH] = np.where(m.ravel()[sel], -d, d)
     return out
-
-
-def _taubin(vertices: np.ndarray, faces: np.ndarray, iterations: int = 20, lam: float = 0.5,
-            mu: float = -0.53) -> np.ndarray:
-    """Taubin lambda/mu smoothing with the uniform umbrella operator (no shrinkage).
-
-    Only used to build the reference for the inner wall; 20 iterations
-    brought the mean wall of a binary-mask sphere from 1.87 to 2.00 mm
-    (target 2, 1 mm voxels).
-    """
-    from scipy.sparse import coo_matrix
-
-    nv = vertices.shape[0]
-    f = faces
-    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
-    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2]])
-    adj = coo_matrix((np.ones(rows.size), (rows, cols)), shape=(nv, nv)).tocsr()
-    adj.data[:] = 1.0  # each neighbour once, however many faces share the edge
-    deg = np.asarray(adj.sum(axis=1)).ravel()
-    deg[deg == 0] = 1.0
-    v = vertices.copy()
-    for _ in range(iterations):
-        v += lam * (adj @ v / deg[:, None] - v)
-        v += mu * (adj @ v / deg[:, None] - v)
-    return v
 
 
 def _max_cell_diagonal(affine: np.ndarray) -> float:
