@@ -117,3 +117,18 @@ def terraced_sphere_case():
     c = (5.0, -7.0, 20.0)
     m = mask_mesh(lambda x: sphere_sdf(x, c, R) < 0, (38, 38, 24), (0.7, 0.7, 1.2), c, rot=rotation(0, 0, 17))
     return m, R, np.asarray(c)
+
+
+def octahedron(r: float, outward: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices and faces of an octahedron of circumradius ``r`` about the origin (outward or inward wound)."""
+    v = np.array([[r, 0, 0], [-r, 0, 0], [0, r, 0], [0, -r, 0], [0, 0, r], [0, 0, -r]], dtype=np.float64)
+    f = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]],
+                 dtype=np.int64)
+    return v, (f if outward else f[:, ::-1].copy())
+
+
+def octahedron_with_cavity() -> Mesh:
+    """An octahedron with an octahedral cavity: two shells, one inward-facing (the cavity path of the check)."""
+    v0, f0 = octahedron(2.0)
+    v1, f1 = octahedron(1.0, outward=False)
+    return Mesh(np.concatenate([v0, v1]), np.concatenate([f0, f1 + len(v0)]))

@@ -18,12 +18,11 @@ from scipy.optimize import linprog
 
 import phantoms as P
 from admesh import admesh_report, needs_admesh, opens_as_single_manifold_part, write_stl
-from mcube.mesh.check import CheckResult, check_mesh, inconsistent_face_count, nonmanifold_vertex_count
+from mcube.mesh.check import CheckResult, check_mesh
 from mcube.model import Mesh, Volume
-from mcube.mesh.selfintersect import (canonical_vertex_ids, count_self_intersections, self_intersections,
-                                 triangles_intersect)
+from mcube.mesh.selfintersect import count_self_intersections, self_intersections, triangles_intersect
 from mcube.stages.extract import extract_surface
-from mcube.mesh.topology import nonmanifold_vertices
+from mcube.mesh.topology import canonical_vertex_ids, inconsistent_face_count, nonmanifold_vertices, topology_counts
 
 CENTER = np.array([12.3, -31.7, 104.2])
 OBLIQUE = (P.rotation(20, -35, 50), (0.7, 0.9, 1.3), False)
@@ -273,7 +272,7 @@ def test_nonmanifold_vertex_count_matches_corner_graph(sphere):
     for _ in range(5):
         keep = rng.random(sphere.n_faces) > 0.3  # ragged patches: many bow-ties
         f = sphere.faces[keep]
-        n = nonmanifold_vertex_count(f, sphere.n_vertices)
+        n = topology_counts(f, sphere.n_vertices).nonmanifold_vertices
         ref = _corner_graph_nonmanifold_vertices(f, sphere.n_vertices)
         assert n == nonmanifold_vertices(f, sphere.n_vertices) == ref
         assert n > 20
@@ -495,7 +494,7 @@ def test_million_face_timing():
          + np.sin(k * xyz[..., 2]) * np.cos(k * xyz[..., 0]))
     field = np.maximum(g, (np.linalg.norm(xyz, axis=-1) - 64.0) / 8.0).astype(np.float32)
     mesh = extract_surface(Volume(field, a, kind="distance"))
-    check_mesh(mesh)  # warm-up (numba cache load)
+    check_mesh(mesh)  # warm-up (first touches of the arrays)
     t0, c0 = time.perf_counter(), time.process_time()
     res = check_mesh(mesh)
     dt, cpu = time.perf_counter() - t0, time.process_time() - c0
@@ -506,9 +505,9 @@ def test_million_face_timing():
 
 def test_any_tree_order_gives_the_same_check():
     """check_mesh(tree_order=...) only changes the search tree: same pairs, cavities and verdict; bad orders ignored."""
-    from mcube.warmup import tiny_solid
+    from meshes import octahedron_with_cavity
 
-    solid = tiny_solid()  # an octahedron with an octahedral cavity
+    solid = octahedron_with_cavity()
     v, f = solid.vertices, solid.faces
     crossing = Mesh(np.concatenate([v, v[:6] + [1.5, 0.3, 0.2]]), np.concatenate([f, f[:8] + len(v)]))
     ref = check_mesh(crossing, locate=True)

@@ -214,7 +214,7 @@ def test_grid_equals_bvh_on_real_ct():
     """ct-pancreas bone (848 k faces): the grid search returns the BVH's distances bit for bit."""
     from conftest import shared_path
     from mcube.io.load import load_volume
-    from mcube.mesh.selfintersect import LEAF, TriangleBVH
+    from mcube.mesh.bvh import LEAF, TriangleBVH
     from mcube.mesh import deviation as dev
 
     m = extract_surface(load_volume(shared_path("ct-pancreas", "series")), 300, inside="above", engine="fast")

@@ -15,12 +15,12 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 import phantoms as P
-from mcube.mesh.check import check_mesh, topology_counts
+from mcube.mesh.bvh import TriangleBVH
+from mcube.mesh.check import check_mesh
+from mcube.mesh.selfintersect import count_self_intersections, self_intersections, star_vertices
+from mcube.mesh.topology import canonical_vertex_ids, degenerate_faces, edge_stats, face_components, topology_counts
 from mcube.model import Mesh, Volume
-from mcube.mesh.selfintersect import (TriangleBVH, canonical_vertex_ids, count_self_intersections,
-                                 self_intersections, star_vertices)
 from mcube.stages.extract import extract_surface
-from mcube.mesh.topology import degenerate_faces, edge_stats, face_components
 
 CENTER = np.array([12.3, -31.7, 104.2])
 
@@ -349,3 +349,196 @@ def test_star_of_some_vertices_only(sphere):
     some = np.array([0, 5, 5, 17, sphere.n_vertices - 1])
     part = star_vertices(sphere.vertices, sphere.faces, only=some)
     assert np.array_equal(part[some], star[some]) and part.sum() == star[np.unique(some)].sum()
+
+
+# ----------------------------------------------------------------------------
+# The C kernels against plain NumPy/Python references, edge cases, threads
+# ----------------------------------------------------------------------------
+
+
+def test_bvh_leaf_size_matches_the_kernels():
+    from mcube.mesh import bvh
+
+    assert bvh._leaf_size() == bvh.LEAF
+
+
+def test_vertex_face_incidence_matches_a_stable_sort():
+    from mcube.mesh.topology import vertex_face_incidence
+
+    rng = np.random.default_rng(4)
+    f = rng.integers(0, 50, size=(400, 3))
+    f[:20, 1] = f[:20, 0]  # degenerate faces too
+    inc = vertex_face_incidence(f, 60)  # (ten unused vertices)
+    corners = np.argsort(f.ravel(), kind="stable")  # by vertex, then face, then position
+    t, q = corners // 3, corners % 3
+    assert np.array_equal(inc.start, np.r_[0, np.cumsum(np.bincount(f.ravel(), minlength=60))])
+    assert np.array_equal(inc.corner, corners)
+    assert np.array_equal(inc.nxt, f[t, (q + 1) % 3]) and np.array_equal(inc.prv, f[t, (q + 2) % 3])
+    with pytest.raises(ValueError, match="face indices"):
+        vertex_face_incidence(f, 40)
+
+
+def test_duplicate_faces_one_definition(sphere):
+    from mcube.mesh.topology import duplicate_faces
+
+    f, nv = broken(sphere, 1)
+    dup = duplicate_faces(f)
+    _, first = np.unique(np.sort(f, axis=1), axis=0, return_index=True)
+    want = np.ones(len(f), bool)
+    want[first] = False
+    assert np.array_equal(dup, want) and dup.sum() > 30
+    assert dup.sum() == topology_counts(f, nv).duplicate_faces
+    # Indices past the packed-key range take the row-wise path: the same marks.
+    assert np.array_equal(duplicate_faces(f + (1 << 22)), want)
+    assert duplicate_faces(np.zeros((0, 3), int)).shape == (0,)
+
+
+def _kd_order_reference(rows, logp):
+    """The level-by-level kd ordering in plain Python (the numba kernel's algorithm)."""
+    P = rows.copy()
+
+    def select(s, e, k, ax):
+        lo, hi, target = s, e - 1, s + k
+        while hi > lo:
+            n = hi - lo + 1
+            if n > 32 * 63:
+                sample = np.sort([P[lo + (q * (n - 1)) // 62, ax] for q in range(63)])
+                pivot = sample[min(62, ((target - lo) * 63) // n)]
+            else:
+                a, b, c = P[lo, ax], P[(lo + hi) // 2, ax], P[hi, ax]
+                pivot = max(min(a, b), min(max(a, b), c))
+            i, j = lo, hi
+            while i <= j:
+                while P[i, ax] < pivot:
+                    i += 1
+                while P[j, ax] > pivot:
+                    j -= 1
+                if i <= j:
+                    P[[i, j]] = P[[j, i]]
+                    i += 1
+                    j -= 1
+            if target <= j:
+                hi = j
+            elif target >= i:
+                lo = i
+            else:
+                break
+
+    cells, cap = [(0, len(P))], (1 << logp) * 4
+    while cap > 4:
+        half, nxt = cap // 2, []
+        for s, e in cells:
+            k = min(e - s, half)
+            if k < e - s:
+                ext = P[s:e, :3].max(axis=0) - P[s:e, :3].min(axis=0)
+                ax = 1 if ext[1] > ext[0] and ext[1] >= ext[2] else 2 if ext[2] > ext[0] and ext[2] > ext[1] else 0
+                select(s, e, k, ax)
+            nxt += [(s, s + k), (s + k, e)]
+        cells, cap = nxt, half
+    return P[:, 3].astype(np.int64)
+
+
+def test_kd_order_matches_the_level_by_level_reference():
+    """The C build (top levels breadth-first, then depth first per thread) gives the reference's order."""
+    s = sdf_sphere(14.0)  # ~5 k faces: the sampled pivot runs at the top levels
+    assert s.n_faces > 32 * 63 * 2
+    b = TriangleBVH(s.vertices, s.faces)
+    cen = s.vertices[s.faces].mean(axis=1)
+    rows = np.c_[(s.vertices[s.faces[:, 0]] + s.vertices[s.faces[:, 1]] + s.vertices[s.faces[:, 2]]) / 3.0,
+                 np.arange(s.n_faces)]
+    assert np.allclose(rows[:, :3], cen)
+    assert np.array_equal(b.order, _kd_order_reference(rows, b.log2_leaves))
+    assert np.array_equal(b.tri_box, np.c_[s.vertices[b.faces].min(axis=1), s.vertices[b.faces].max(axis=1)])
+
+
+def test_empty_single_and_degenerate_meshes():
+    from mcube.mesh.check import winding_numbers
+    from mcube.mesh.topology import vertex_face_incidence
+
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0.5, 0, 0]], float)
+    none = np.zeros((0, 3), int)
+    for f in (none, np.array([[0, 1, 2]]), np.array([[0, 1, 3], [0, 1, 2], [0, 0, 2]])):
+        b = TriangleBVH(v, f)
+        assert b.node_box.shape == (2 << b.log2_leaves, 6) and np.array_equal(np.sort(b.order), np.arange(len(f)))
+        assert len(self_intersections(v, f)) == 0 == count_self_intersections(v, f)
+        assert not star_vertices(v, f).any()
+        assert vertex_face_incidence(f, 4).start[-1] == 3 * len(f)
+        n, lab = face_components(f, 4)
+        assert n == (len(f) > 0) and np.all(lab == 0)
+        assert np.array_equal(winding_numbers(v, f, v), np.zeros(4, int))
+    one = topology_counts(np.array([[0, 1, 2]]), 3)
+    assert (one.n_edges, one.boundary_edges, one.nonmanifold_vertices) == (3, 3, 0) and one.open_face.all()
+    assert topology_counts(none, 3).n_edges == 0
+    assert check_mesh(Mesh(v, [[0, 1, 2]])).problems == ["3 open edges (1 hole)"]
+    # A zero-area face lying on its neighbour: skipped by the pair test, reported as degenerate.
+    res = check_mesh(Mesh(v, [[0, 1, 3], [0, 1, 2]]))
+    assert res.degenerate_faces == 1 and res.self_intersections == 0
+    assert canonical_vertex_ids(np.zeros((0, 3))).shape == (0,)
+
+
+def test_huge_coordinates_give_the_same_pairs():
+    """Scaling by a power of two is exact, and every tolerance is relative: the same pairs at 1e60 mm."""
+    mesh, _ = two_spheres()
+    full = self_intersections(mesh.vertices, mesh.faces)
+    big = mesh.vertices * 2.0 ** 200
+    assert np.array_equal(self_intersections(big, mesh.faces), full) and len(full) > 50
+    assert np.array_equal(star_vertices(big, mesh.faces), star_vertices(mesh.vertices, mesh.faces))
+    a, b = check_mesh(mesh), check_mesh(Mesh(big, mesh.faces))
+    assert (a.problems, a.shells, a.degenerate_faces) == (b.problems, b.shells, b.degenerate_faces)
+    assert b.volume_mm3 == pytest.approx(a.volume_mm3 * 2.0 ** 600, rel=1e-12)
+
+
+def test_check_passes_match_numpy(sphere):
+    from mcube.mesh.check import _extents, _face_geometry, winding_numbers
+
+    rng = np.random.default_rng(9)
+    v = sphere.vertices + rng.normal(0, 0.3, sphere.vertices.shape)
+    f = np.ascontiguousarray(sphere.faces)
+    v[7] = np.nan
+    finite = np.isfinite(v).all(axis=1)
+    used, box, n_used, scale = _extents(v, f, finite)
+    want_used = np.zeros(len(v), bool)
+    want_used[f.ravel()] = True
+    want_used &= finite
+    assert np.array_equal(used, want_used) and n_used == want_used.sum()
+    assert np.array_equal(box, [v[want_used].min(axis=0), v[want_used].max(axis=0)])
+    assert scale == (v[finite].max(axis=0) - v[finite].min(axis=0)).max()
+    o = v[finite].mean(axis=0)
+    vol6, area2, deg = _face_geometry(v, f, finite, o, scale)
+    w = np.where(finite[:, None], v, 0.0)
+    a, b, c = (w[f[:, q]] - o for q in range(3))
+    want_vol = a[:, 0] * (b[:, 1] * c[:, 2] - b[:, 2] * c[:, 1]) + a[:, 1] * (b[:, 2] * c[:, 0] - b[:, 0] * c[:, 2]) \
+        + a[:, 2] * (b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0])
+    cr = np.cross(b - a, c - a)
+    assert np.array_equal(vol6, want_vol) and np.allclose(area2, np.linalg.norm(cr, axis=1), rtol=1e-14)
+    assert not deg.any()
+    # Winding numbers: 1 well inside the (unperturbed) sphere, 0 well outside.
+    pts = CENTER + rng.uniform(-14, 14, (500, 3))
+    r = np.linalg.norm(pts - CENTER, axis=1)
+    wn = winding_numbers(sphere.vertices, sphere.faces, pts)
+    assert np.array_equal(wn[r < 9], np.ones((r < 9).sum())) and not wn[r > 11].any()
+
+
+def test_results_do_not_depend_on_the_thread_count(sphere):
+    from mcube import native
+
+    mesh = Mesh(sphere.vertices + np.random.default_rng(3).normal(0, 0.4, sphere.vertices.shape), sphere.faces)
+    big = Mesh(np.vstack([mesh.vertices + [30.0 * k, 0, 0] for k in range(30)]),
+               np.vstack([mesh.faces + k * mesh.n_vertices for k in range(30)]))  # past the parallel thresholds
+
+    def run():
+        b = TriangleBVH(big.vertices, big.faces)
+        c = topology_counts(big.faces, big.n_vertices)
+        return (b.order, b.node_box, self_intersections(big.vertices, big.faces),
+                star_vertices(big.vertices, big.faces), c.n_edges, c.open_face,
+                check_mesh(big, locate=True).bad_faces)
+    try:
+        native.set_threads(1)
+        one = run()
+        native.set_threads(3)
+        three = run()
+    finally:
+        native.set_threads(None)
+    assert len(one[2]) > 1000
+    for x, y in zip(one, three):
+        assert np.array_equal(x, y)

@@ -8,13 +8,16 @@ no two faces intersect, and every shell faces outward - except cavity walls:
 an inward-facing shell that lies inside an outward one (a hollowed part, a
 bone's marrow space) is a legitimate cavity.
 
-Cost, after the one-off numba compilation (cached on disk): 1.3 s of CPU
-for the 848 k-face smoothed CT bone surface (1302 shells, 342 cavities),
-half of it the self-intersection narrow phase; every pass but the CSR
-build runs on both cores. (It was 2.4 s of CPU before the topology counts
-became one compiled per-vertex pass, components a union-find, welding a
-hash table and the cavity rays parallel.) Loading the cached kernels in a
-fresh process costs ~0.1 s on top of numba's own ~0.2 s start-up.
+The top of the mesh layer: it composes the topology counts
+(:mod:`mcube.mesh.topology`), the search tree (:mod:`mcube.mesh.bvh`) and the
+exact pair tests (:mod:`mcube.mesh.selfintersect`), and adds its own passes
+in C (``native/check.c``): extents, per-face volume/area/degeneracy in one
+pass about the centroid, and the cavity test's ray-cast winding numbers. One
+tree serves the cavity test and the intersection test, and one vertex ->
+corner incidence the topology counts and the flat-fan test. The per-face,
+per-vertex and search passes run on all cores; the serial ones (incidence,
+welding, components, extents) take about a tenth of the time. Of the rest,
+the pair search is about half and the tree's kd ordering a sixth.
 See tests/test_check.py::test_million_face_timing (MCUBE_BENCH=1).
 """
 from __future__ import annotations
@@ -23,10 +26,23 @@ import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from .._numba import njit, prange
 
 from ..model import Mesh
-from .topology import finite_rows
+from ..native import F64, I64, U8, f64, i64, kernel, parallel
+from .bvh import TriangleBVH
+from .selfintersect import count_self_intersections, self_intersections, star_vertices
+from .topology import (boundary_loops, canonical_vertex_ids, face_components, finite_rows, inconsistent_face_count,
+                       topology_counts)
+
+__all__ = ["CheckResult", "check_mesh", "winding_numbers"]
+
+_extents_kernel = kernel("chk_extents", [F64, i64, I64, i64, U8, U8, F64, F64], i64)
+_face_geometry_kernel = kernel("chk_face_geometry", [F64, I64, U8, F64, f64, i64, i64, F64, F64, U8])
+_largest_face = kernel("chk_largest_face_per_shell", [F64, I64, i64, I64])
+_winding_kernel = kernel("chk_winding", [F64, I64, i64, F64, i64, I64, I64, F64, F64, i64, i64, I64])
+
+#: Faces per thread of the per-face pass at least.
+_MIN_ROWS = 20_000
 
 
 @dataclass
@@ -131,9 +147,6 @@ def check_mesh(mesh: Mesh | list[Mesh], *, intersections: bool = True, locate: b
 
 def _check(mesh: Mesh, intersections: bool, locate: bool = False, changed=None, known_pairs=None,
            tree_order=None) -> CheckResult:
-    from .selfintersect import (TriangleBVH, canonical_vertex_ids, count_self_intersections, self_intersections,
-                                star_vertices)
-
     v = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
     f = np.ascontiguousarray(mesh.faces, dtype=np.int64)
     nv, m = mesh.n_vertices, mesh.n_faces
@@ -191,7 +204,7 @@ def _check(mesh: Mesh, intersections: bool, locate: bool = False, changed=None, 
 
     res.volume_mm3 = float(vol6.sum() / 6.0)
     res.area_mm2 = float(area2.sum() / 2.0)
-    n_shells, shell_of_face = _face_components_kernel(f, nv)
+    n_shells, shell_of_face = face_components(f, nv)
     res.shells = int(n_shells)
     bvh = None
     if intersections and (locate or changed is not None):
@@ -243,439 +256,26 @@ def _check(mesh: Mesh, intersections: bool, locate: bool = False, changed=None, 
     return res
 
 
-@njit(cache=True)
-def _extents(V, F, finite):
-    """Used finite vertices, their bounding box and count, and the largest
-    side of the finite vertices' box (the degenerate-area scale)."""
-    n = V.shape[0]
-    used = np.zeros(n, dtype=np.bool_)
-    for t in range(F.shape[0]):
-        for q in range(3):
-            used[F[t, q]] = True
+def _extents(v, f, finite):
+    """Used finite vertices (bool), their bounding box (2, 3) and count, and the
+    largest side of the finite vertices' box (the degenerate-area scale)."""
+    used = np.zeros(v.shape[0], dtype=np.bool_)
     box = np.empty((2, 3))
-    box[0, :] = np.inf
-    box[1, :] = -np.inf
-    fin = np.empty((2, 3))
-    fin[0, :] = np.inf
-    fin[1, :] = -np.inf
-    n_used = 0
-    for x in range(n):
-        if not finite[x]:
-            used[x] = False
-            continue
-        for k in range(3):
-            fin[0, k] = min(fin[0, k], V[x, k])
-            fin[1, k] = max(fin[1, k], V[x, k])
-        if used[x]:
-            n_used += 1
-            for k in range(3):
-                box[0, k] = min(box[0, k], V[x, k])
-                box[1, k] = max(box[1, k], V[x, k])
-    scale = 0.0
-    for k in range(3):
-        if fin[1, k] >= fin[0, k]:
-            scale = max(scale, fin[1, k] - fin[0, k])
-    return used, box, n_used, scale
+    scale = np.zeros(1)
+    n_used = _extents_kernel(v, v.shape[0], f, f.shape[0], finite.view(np.uint8), used.view(np.uint8), box, scale)
+    return used, box, int(n_used), float(scale[0])
 
 
-@njit(cache=True, parallel=True)
-def _face_geometry(V, F, finite, o, scale):
+def _face_geometry(v, f, finite, o, scale):
     """Six times the signed volume of the tetrahedron (o, face) and twice the
     area of each face (non-finite vertices at 0), and the degenerate mask."""
-    m = F.shape[0]
-    vol6 = np.empty(m)
-    area2 = np.empty(m)
-    deg = np.empty(m, dtype=np.bool_)
-    thr = (1e-12 * scale * scale) ** 2
-    for t in prange(m):
-        i, j, k = F[t, 0], F[t, 1], F[t, 2]
-        ax = (V[i, 0] if finite[i] else 0.0) - o[0]
-        ay = (V[i, 1] if finite[i] else 0.0) - o[1]
-        az = (V[i, 2] if finite[i] else 0.0) - o[2]
-        bx = (V[j, 0] if finite[j] else 0.0) - o[0]
-        by = (V[j, 1] if finite[j] else 0.0) - o[1]
-        bz = (V[j, 2] if finite[j] else 0.0) - o[2]
-        cx = (V[k, 0] if finite[k] else 0.0) - o[0]
-        cy = (V[k, 1] if finite[k] else 0.0) - o[1]
-        cz = (V[k, 2] if finite[k] else 0.0) - o[2]
-        vol6[t] = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)
-        ux, uy, uz = bx - ax, by - ay, bz - az
-        wx, wy, wz = cx - ax, cy - ay, cz - az
-        nx = uy * wz - uz * wy
-        ny = uz * wx - ux * wz
-        nz = ux * wy - uy * wx
-        a2 = np.sqrt(nx * nx + ny * ny + nz * nz)
-        area2[t] = a2
-        deg[t] = i == j or j == k or i == k or a2 * a2 <= thr
+    m = f.shape[0]
+    vol6, area2, deg = np.empty(m), np.empty(m), np.empty(m, dtype=np.bool_)
+    o = np.ascontiguousarray(o, dtype=np.float64)
+    fin = finite.view(np.uint8)
+    parallel(lambda a, b: _face_geometry_kernel(v, f, fin, o, float(scale), a, b, vol6, area2, deg.view(np.uint8)),
+             m, min_items=_MIN_ROWS)
     return vol6, area2, deg
-
-
-# --------------------------------------------------------------------------
-# Topology counts (compiled; mcube.mesh.topology delegates here)
-# --------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class TopologyCounts:
-    """Edge, vertex and face counts of one pass (see :func:`topology_counts`)."""
-
-    n_edges: int
-    boundary_edges: int
-    nonmanifold_edges: int
-    misoriented_edges: int
-    nonmanifold_vertices: int
-    duplicate_faces: int
-    #: Faces with a boundary edge (used by no other face).
-    open_face: np.ndarray
-    #: ``(start, nxt, prv)`` of the vertex -> corner incidence (:func:`_corner_csr`)
-    incidence: tuple = ()
-
-
-def topology_counts(faces: np.ndarray, n_vertices: int) -> TopologyCounts:
-    """All edge and vertex topology counts of a triangle mesh in one compiled pass.
-
-    Same definitions as :func:`mcube.mesh.topology.edge_stats` (boundary: used by
-    one face; non-manifold: by three or more; misoriented: by two in the
-    same direction), :func:`mcube.mesh.topology.nonmanifold_vertices` and
-    :func:`duplicate_face_count`, without sorting the 3M half-edges: the
-    vertex -> corner incidence (CSR) groups them per lower endpoint, where
-    there are ~6. 0.08 s for 848 k faces on two cores (the sort-based
-    versions took 0.29 s together).
-    """
-    f = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
-    nv = int(n_vertices)
-    open_face = np.zeros(f.shape[0], dtype=np.bool_)
-    if f.shape[0] == 0:
-        return TopologyCounts(0, 0, 0, 0, 0, 0, open_face)
-    start, corner, nxt, prv = _corner_csr(f, nv)
-    c = _topology_kernel(nv, start, corner, nxt, prv, open_face)
-    return TopologyCounts(*(int(x) for x in c), open_face, (start, nxt, prv))
-
-
-@njit(cache=True)
-def _corner_csr(F, n_vertices):
-    """Vertex -> corner incidence in CSR form, faces ascending per vertex.
-
-    Per corner: ``corner`` (3 t + q), and the next and previous vertex of
-    face t (contiguous, so the per-vertex passes never look F up again).
-    """
-    m = F.shape[0]
-    start = np.zeros(n_vertices + 1, dtype=np.int64)
-    for t in range(m):
-        for q in range(3):
-            start[F[t, q] + 1] += 1
-    for v in range(n_vertices):
-        start[v + 1] += start[v]
-    fill = start[:-1].copy()
-    corner = np.empty(3 * m, dtype=np.int64)
-    nxt = np.empty(3 * m, dtype=np.int64)
-    prv = np.empty(3 * m, dtype=np.int64)
-    for t in range(m):
-        a = F[t, 0]
-        b = F[t, 1]
-        c = F[t, 2]
-        i = fill[a]
-        corner[i] = 3 * t
-        nxt[i] = b
-        prv[i] = c
-        fill[a] = i + 1
-        i = fill[b]
-        corner[i] = 3 * t + 1
-        nxt[i] = c
-        prv[i] = a
-        fill[b] = i + 1
-        i = fill[c]
-        corner[i] = 3 * t + 2
-        nxt[i] = a
-        prv[i] = b
-        fill[c] = i + 1
-    return start, corner, nxt, prv
-
-
-@njit(cache=True, inline="always")
-def _sort_pairs(key, val, n):
-    # Insertion sort of (key, val) by key for the usual ~6-12 entries; argsort for big fans.
-    if n <= 32:
-        for r in range(1, n):
-            kv = key[r]
-            vv = val[r]
-            q = r - 1
-            while q >= 0 and key[q] > kv:
-                key[q + 1] = key[q]
-                val[q + 1] = val[q]
-                q -= 1
-            key[q + 1] = kv
-            val[q + 1] = vv
-    else:
-        srt = np.argsort(key[:n], kind="mergesort")
-        k2 = key[:n][srt]
-        v2 = val[:n][srt]
-        key[:n] = k2
-        val[:n] = v2
-
-
-@njit(cache=True, inline="always")
-def _find(parent, x):
-    while parent[x] != x:
-        parent[x] = parent[parent[x]]
-        x = parent[x]
-    return x
-
-
-@njit(cache=True)
-def _topology_block(v0, v1, n_vertices, start, corner, nxt, prv, open_face, kmax, out):
-    """The per-vertex work of :func:`_topology_kernel` for vertices v0..v1-1.
-
-    At vertex v: the edges whose lower end is v (grouped by the other end:
-    used once = boundary, more than twice = non-manifold, twice in the same
-    direction = misoriented); the faces whose smallest index is v (grouped by
-    the other two: duplicates); the fan of non-degenerate faces, linked
-    across edges through v by a union-find (more than one group: a
-    non-manifold vertex). O(k log k) per vertex of degree k, so huge fans
-    (cone apices) stay cheap.
-    """
-    key = np.empty(2 * kmax + 2, dtype=np.int64)
-    val = np.empty(2 * kmax + 2, dtype=np.int64)
-    key2 = np.empty(kmax + 1, dtype=np.int64)
-    val2 = np.empty(kmax + 1, dtype=np.int64)
-    fk = np.empty(2 * kmax + 2, dtype=np.int64)
-    fv = np.empty(2 * kmax + 2, dtype=np.int64)
-    parent = np.empty(kmax + 1, dtype=np.int64)
-    n_e = n_b = n_nm = n_mis = n_nmv = n_dup = 0
-    for v in range(v0, v1):
-        s0 = start[v]
-        k = start[v + 1] - s0
-        ne = 0  # edges with lower end v: (other end, 2 t + forward)
-        nd = 0  # faces whose smallest index is v: (sorted rest, t)
-        nf = 0  # non-degenerate faces of the fan: other ends per face
-        for x in range(s0, s0 + k):
-            c = corner[x]
-            t = c // 3
-            w = nxt[x]
-            u = prv[x]
-            if v <= w:  # v -> w (a self-loop v -> v is counted here, once)
-                key[ne] = w
-                val[ne] = 2 * t + (1 if v < w else 0)
-                ne += 1
-            if v < u:  # u -> v, seen from the lower end: backward
-                key[ne] = u
-                val[ne] = 2 * t
-                ne += 1
-            if v != w and v != u and w != u:
-                fk[2 * nf] = w
-                fv[2 * nf] = nf
-                fk[2 * nf + 1] = u
-                fv[2 * nf + 1] = nf
-                parent[nf] = nf
-                nf += 1
-                if v < w and v < u:
-                    key2[nd] = min(w, u) * n_vertices + max(w, u)
-                    val2[nd] = t
-                    nd += 1
-            elif v <= w and v <= u:
-                # Degenerate face with smallest index v: counted at one corner only
-                # (the first occurrence of v in the face).
-                q = c - 3 * t
-                first = (q == 0) or (q == 1 and u != v) or (q == 2 and u != v and w != v)
-                if first:
-                    key2[nd] = min(w, u) * n_vertices + max(w, u)
-                    val2[nd] = t
-                    nd += 1
-        _sort_pairs(key, val, ne)
-        r = 0
-        while r < ne:
-            e = r + 1
-            fw = val[r] & 1
-            while e < ne and key[e] == key[r]:
-                fw += val[e] & 1
-                e += 1
-            cnt = e - r
-            n_e += 1
-            if cnt == 1:
-                n_b += 1
-                open_face[val[r] >> 1] = True
-            elif cnt > 2:
-                n_nm += 1
-            elif fw != 1:
-                n_mis += 1
-            r = e
-        if nd > 1:
-            _sort_pairs(key2, val2, nd)
-            for r in range(1, nd):
-                if key2[r] == key2[r - 1]:
-                    n_dup += 1
-        if nf > 1:
-            _sort_pairs(fk, fv, 2 * nf)
-            groups = nf
-            for r in range(1, 2 * nf):
-                if fk[r] != fk[r - 1]:
-                    continue
-                x = _find(parent, fv[r - 1])
-                y = _find(parent, fv[r])
-                if x != y:
-                    parent[max(x, y)] = min(x, y)
-                    groups -= 1
-            if groups > 1:
-                n_nmv += 1
-    out[0] = n_e
-    out[1] = n_b
-    out[2] = n_nm
-    out[3] = n_mis
-    out[4] = n_nmv
-    out[5] = n_dup
-
-
-@njit(cache=True, parallel=True)
-def _topology_kernel(n_vertices, start, corner, nxt, prv, open_face):
-    """Counts (edges, boundary, non-manifold, misoriented edges, non-manifold
-    vertices, duplicate faces), vertex blocks in parallel; marks in
-    ``open_face`` the face of every boundary edge."""
-    kmax = 0
-    for v in range(n_vertices):
-        kmax = max(kmax, start[v + 1] - start[v])
-    n_chunks = 16
-    per = (n_vertices + n_chunks - 1) // n_chunks
-    acc = np.zeros((n_chunks, 6), dtype=np.int64)
-    for ch in prange(n_chunks):
-        _topology_block(ch * per, min((ch + 1) * per, n_vertices), n_vertices, start, corner, nxt, prv,
-                        open_face, kmax, acc[ch])
-    return acc.sum(axis=0)
-
-
-@njit(cache=True, nogil=True)
-def _any_corner_kernel(mask, F):
-    """:func:`mcube.mesh.topology.any_corner` in one pass (numpy's three gathers take 4 ms on 850 k faces)."""
-    out = np.empty(F.shape[0], dtype=np.bool_)
-    for t in range(F.shape[0]):
-        out[t] = mask[F[t, 0]] or mask[F[t, 1]] or mask[F[t, 2]]
-    return out
-
-
-@njit(cache=True, nogil=True)
-def _grow_kernel(region, F, rings):
-    """``rings`` rings of vertices added to ``region`` through shared faces (in place)."""
-    for _ in range(rings):
-        touching = _any_corner_kernel(region, F)
-        for t in range(F.shape[0]):
-            if touching[t]:
-                region[F[t, 0]] = True
-                region[F[t, 1]] = True
-                region[F[t, 2]] = True
-    return region
-
-
-@njit(cache=True)
-def _face_components_kernel(F, n_vertices):
-    """Components of faces sharing a vertex: union-find over vertices (the lower root wins).
-
-    Labels follow each component's lowest vertex index, the order of
-    scipy.sparse.csgraph's labels renumbered to the components holding faces.
-    """
-    parent = np.arange(n_vertices)
-    for t in range(F.shape[0]):
-        for q in range(2):
-            x = _find(parent, F[t, q])
-            y = _find(parent, F[t, q + 1])
-            if x < y:
-                parent[y] = x
-            elif y < x:
-                parent[x] = y
-    lab = np.full(n_vertices, -1, dtype=np.int64)
-    m = F.shape[0]
-    for t in range(m):
-        lab[_find(parent, F[t, 0])] = 0
-    n = 0
-    for v in range(n_vertices):
-        if lab[v] == 0:
-            lab[v] = n
-            n += 1
-    out = np.empty(m, dtype=np.int64)
-    for t in range(m):
-        out[t] = lab[_find(parent, F[t, 0])]
-    return n, out
-
-
-def boundary_loops(faces: np.ndarray, n_vertices: int) -> int:
-    """Number of holes: connected groups of boundary edges (edges used by one face)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    key = e[:, 0] * np.int64(n_vertices) + e[:, 1]
-    uniq, counts = np.unique(key, return_counts=True)
-    b = uniq[counts == 1]
-    if b.size == 0:
-        return 0
-    lo, hi = b // n_vertices, b % n_vertices
-    verts, idx = np.unique(np.concatenate([lo, hi]), return_inverse=True)
-    g = coo_matrix((np.ones(b.size, np.int8), (idx[: b.size], idx[b.size:])), shape=(verts.size, verts.size))
-    return int(connected_components(g, directed=False)[0])
-
-
-def duplicate_face_count(faces: np.ndarray, n_vertices: int) -> int:
-    """Faces that repeat an earlier face's vertex set (either winding)."""
-    s = np.sort(faces, axis=1)
-    if n_vertices < (1 << 21):
-        # Three 21-bit indices pack into one int64: a 1-D unique is ~5x faster
-        # than numpy's row-wise unique (topology.duplicate_faces).
-        key = (s[:, 0] << 42) | (s[:, 1] << 21) | s[:, 2]
-        key.sort()
-        return int(np.count_nonzero(key[1:] == key[:-1]))
-    return int(faces.shape[0] - np.unique(s, axis=0).shape[0])
-
-
-def nonmanifold_vertex_count(faces: np.ndarray, n_vertices: int) -> int:
-    """Vertices whose incident (non-degenerate) faces split into more than one edge-connected fan."""
-    return topology_counts(faces, n_vertices).nonmanifold_vertices
-
-
-def inconsistent_face_count(faces: np.ndarray, n_vertices: int) -> int:
-    """Fewest faces to flip so every manifold edge is traversed once each way.
-
-    Faces are two-coloured across edges shared by exactly two faces: the same
-    colour where the edge is traversed in opposite directions, different where
-    in the same direction. A connected "double cover" graph over (face, colour)
-    does it without a Python loop. Per face-connected patch the minority
-    colour is the count; 0 is returned when the winding cannot be made
-    consistent at all (a Möbius-like patch), which the caller words apart.
-    """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    m = faces.shape[0]
-    he = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    fid = np.tile(np.arange(m), 3)
-    lo, hi = np.minimum(he[:, 0], he[:, 1]), np.maximum(he[:, 0], he[:, 1])
-    key = lo * np.int64(n_vertices) + hi
-    order = np.argsort(key, kind="stable")
-    ks = key[order]
-    starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
-    counts = np.diff(np.r_[starts, ks.size])
-    two = starts[counts == 2]
-    i, j = order[two], order[two + 1]
-    same_dir = he[i, 0] == he[j, 0]  # same direction: the two faces disagree
-    fi, fj = fid[i], fid[j]
-    # Node (f, c) is 2f + c. Consistent edge: (fi,c)-(fj,c); misoriented: (fi,c)-(fj,1-c).
-    flip = same_dir.astype(np.int64)
-    rows = np.concatenate([2 * fi, 2 * fi + 1])
-    cols = np.concatenate([2 * fj + flip, 2 * fj + 1 - flip])
-    g = coo_matrix((np.ones(rows.size, np.int8), (rows, cols)), shape=(2 * m, 2 * m))
-    _, lab = connected_components(g, directed=False)
-    c0, c1 = lab[0::2], lab[1::2]
-    if np.any(c0 == c1):
-        return 0
-    # Each patch is a pair of double-cover components {A, B}; faces whose colour-0
-    # node is in A form one class. Count class sizes and take the smaller of each pair.
-    size = np.bincount(c0, minlength=lab.max() + 1)
-    partner = np.empty(lab.max() + 1, dtype=np.int64)
-    partner[c0] = c1
-    seen = np.unique(c0)
-    total = 0
-    for a in seen:  # one entry per (patch, class): few, not per face
-        b = partner[a]
-        if size[a] <= size[b] and (size[a] < size[b] or a < b):
-            total += int(size[a])
-    return total
 
 
 def _closed_negative_shells(vol6, shell_of_face, n_shells, open_face) -> np.ndarray:
@@ -692,15 +292,11 @@ def _closed_negative_shells(vol6, shell_of_face, n_shells, open_face) -> np.ndar
     return np.flatnonzero((shell_vol < 0) & ~open_shell)
 
 
-@njit(cache=True)
 def _largest_face_per_shell(area2, shell_of_face, n_shells):
     """Index of the largest face of each shell (ties: the last; NaN counts as largest, as in a sort)."""
     best = np.full(n_shells, -1, dtype=np.int64)
-    for t in range(area2.shape[0]):
-        s = shell_of_face[t]
-        b = best[s]
-        if b < 0 or np.isnan(area2[t]) or (not np.isnan(area2[b]) and area2[t] >= area2[b]):
-            best[s] = t
+    _largest_face(np.ascontiguousarray(area2, dtype=np.float64), np.ascontiguousarray(shell_of_face, dtype=np.int64),
+                  len(area2), best)
     return best
 
 
@@ -722,92 +318,6 @@ def _count_cavities(v, f, area2, shell_of_face, n_shells, neg, bvh, finite, o) -
     return int(np.count_nonzero(wn >= 1))
 
 
-@njit(cache=True)
-def _ray_winding(V, F, NB, logp, leaf, shell, own, p, d):
-    """Signed crossings of the ray p + t d (t > 0) with faces not of shell `own`: the winding number."""
-    pp = 1 << logp
-    m = F.shape[0]
-    stack = np.empty(2 * logp + 4, dtype=np.int64)
-    stack[0] = 1
-    top = 1
-    w = 0
-    inv = np.empty(3)
-    for k in range(3):
-        inv[k] = 1.0 / d[k] if d[k] != 0 else np.inf
-    while top > 0:
-        top -= 1
-        n = stack[top]
-        if NB[n, 0] > NB[n, 3]:
-            # An empty subtree (inverted box): the slab test below would pass
-            # it (both slab ends swap to +-inf) and the ray would walk every
-            # empty leaf under it - 49 k of them for some probes of the CT.
-            continue
-        # Slab test of the ray against the node box.
-        tmin = 0.0
-        tmax = np.inf
-        for k in range(3):
-            t1 = (NB[n, k] - p[k]) * inv[k]
-            t2 = (NB[n, k + 3] - p[k]) * inv[k]
-            if t1 > t2:
-                t1, t2 = t2, t1
-            tmin = max(tmin, t1)
-            tmax = min(tmax, t2)
-        if not tmin <= tmax:
-            continue
-        if n < pp:
-            stack[top] = 2 * n
-            stack[top + 1] = 2 * n + 1
-            top += 2
-            continue
-        i0 = (n - pp) * leaf
-        for i in range(i0, min(i0 + leaf, m)):
-            if shell[i] == own:
-                continue
-            a, b, c = F[i, 0], F[i, 1], F[i, 2]
-            # Moller-Trumbore, in scalars (no temporary arrays).
-            e1x, e1y, e1z = V[b, 0] - V[a, 0], V[b, 1] - V[a, 1], V[b, 2] - V[a, 2]
-            e2x, e2y, e2z = V[c, 0] - V[a, 0], V[c, 1] - V[a, 1], V[c, 2] - V[a, 2]
-            hx = d[1] * e2z - d[2] * e2y
-            hy = d[2] * e2x - d[0] * e2z
-            hz = d[0] * e2y - d[1] * e2x
-            det = e1x * hx + e1y * hy + e1z * hz
-            if det == 0.0:
-                continue
-            sx, sy, sz = p[0] - V[a, 0], p[1] - V[a, 1], p[2] - V[a, 2]
-            u = (sx * hx + sy * hy + sz * hz) / det
-            if u < 0.0 or u > 1.0:
-                continue
-            qx = sy * e1z - sz * e1y
-            qy = sz * e1x - sx * e1z
-            qz = sx * e1y - sy * e1x
-            vv = (d[0] * qx + d[1] * qy + d[2] * qz) / det
-            if vv < 0.0 or u + vv > 1.0:
-                continue
-            if (e2x * qx + e2y * qy + e2z * qz) / det <= 0.0:
-                continue
-            # Leaving an outward face (d . n > 0, i.e. det < 0) counts +1, entering -1.
-            w += 1 if det < 0 else -1
-    return w
-
-
-@njit(cache=True, parallel=True)
-def _winding_kernel(V, F, NB, logp, leaf, shell, own, P, dirs):
-    """Median of the three rays' winding numbers per probe, probes in parallel.
-
-    The third ray is cast only when the first two disagree (the median of
-    three equals two that agree)."""
-    out = np.empty(P.shape[0], dtype=np.int64)
-    for n in prange(P.shape[0]):
-        w0 = _ray_winding(V, F, NB, logp, leaf, shell, own[n], P[n], dirs[0])
-        w1 = _ray_winding(V, F, NB, logp, leaf, shell, own[n], P[n], dirs[1])
-        if w0 == w1:
-            out[n] = w0
-        else:
-            w2 = _ray_winding(V, F, NB, logp, leaf, shell, own[n], P[n], dirs[2])
-            out[n] = max(min(w0, w1), min(max(w0, w1), w2))
-    return out
-
-
 def winding_numbers(vertices, faces, points, *, shell_of_face=None, probe_shells=None, bvh=None) -> np.ndarray:
     """Winding number of the mesh around each point, by ray casting (3 rays, median).
 
@@ -816,10 +326,8 @@ def winding_numbers(vertices, faces, points, *, shell_of_face=None, probe_shells
     the rest of the mesh around a point on that shell. Rays go in three
     fixed, irrational-ish directions; the median guards against a ray grazing
     an edge and counting a face twice or not at all. ``bvh``: a prebuilt
-    :class:`~mcube.mesh.selfintersect.TriangleBVH` of these faces.
+    :class:`~mcube.mesh.bvh.TriangleBVH` of these faces.
     """
-    from .selfintersect import LEAF, TriangleBVH
-
     if bvh is None:
         bvh = TriangleBVH(vertices, faces)
     pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
@@ -832,4 +340,7 @@ def winding_numbers(vertices, faces, points, *, shell_of_face=None, probe_shells
     dirs = np.array([[0.5773, 0.5774, 0.5775], [-0.6, 0.3001, 0.7416], [0.2673, -0.8018, 0.5347]])
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     v = np.ascontiguousarray(vertices, dtype=np.float64)
-    return _winding_kernel(v, bvh.faces, bvh.node_box, bvh.log2_leaves, LEAF, shell, own, pts, dirs)
+    out = np.empty(len(pts), dtype=np.int64)
+    parallel(lambda a, b: _winding_kernel(v, bvh.faces, len(bvh.faces), bvh.node_box, bvh.log2_leaves, shell, own, pts,
+                                          dirs, a, b, out), len(pts))
+    return out

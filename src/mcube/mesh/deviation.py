@@ -244,7 +244,7 @@ class _Grid:
         d2, ok = _grid_nearest(points, self.v, self.f, self.tri_box, self.origin, self.cell, self.dims,
                                self.blockmap, self.start, self.items, _MAX_CELLS, _CHUNKS)
         if not ok.all():
-            from .selfintersect import LEAF, TriangleBVH
+            from .bvh import LEAF, TriangleBVH
 
             if self._bvh is None:
                 self._bvh = TriangleBVH(self.v, self.f)
