@@ -394,7 +394,7 @@ def test_duplicate_faces_one_definition(sphere):
 
 
 def _kd_order_reference(rows, logp):
-    """The level-by-level kd ordering in plain Python (the numba kernel's algorithm)."""
+    """The kd ordering level by level (all cells of one level, then the next), in plain Python."""
     P = rows.copy()
 
     def select(s, e, k, ax):

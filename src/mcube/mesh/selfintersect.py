@@ -48,9 +48,9 @@ So contacts closer than about ``1e-9 L`` may be reported as intersections,
 and crossings deeper than that are found; it is not exact-arithmetic robust in
 between (an exact fallback inside the filter would decide nothing the plane
 tolerance has not already decided, and would change verdicts). Tested against
-a linear-programming reference on random pairs. The C code keeps the numba
-version's operation order, with FMA contraction off: the same pairs, bit for
-bit.
+a linear-programming reference on random pairs. The C code fixes the
+operation order of every expression and is built without FMA contraction, so
+the pairs are the same on every machine and thread count.
 
 Incremental use
 ---------------

@@ -4,8 +4,9 @@
  * docstring for what counts and why), the dual-tree and per-face searches
  * over the triangle BVH, their set-up, and the flat-fan (star) test.
  *
- * Every expression keeps the operation order of the numba kernels it
- * replaced: with FMA contraction off, the verdicts are bit-for-bit the same. */
+ * Keep the operation order of every expression: with FMA contraction off
+ * (setup.py) the verdicts are reproducible bit for bit, and the tolerances
+ * were tuned on exactly these roundings. */
 #include <math.h>
 #include <stdlib.h>
 
