@@ -13,18 +13,17 @@ from .manifest import remove_temp_files, signals_deferred
 #: Modules the forkserver imports once, so each fresh worker process starts
 #: in milliseconds instead of re-importing SciPy and friends (measured: 8
 #: one-case workers 5.2 s with spawn, 1.1 s with a preloaded forkserver).
-#: Importing these starts no thread beyond OpenBLAS's (numba starts its
-#: threading layer only at the first parallel call; VTK is not preloaded),
-#: so forking from the server stays safe. Missing modules are skipped.
-_PRELOAD = ["numpy", "scipy.ndimage", "scipy.sparse.csgraph", "skimage.measure", "nibabel", "pydicom", "numba",
+#: Importing these starts no thread beyond OpenBLAS's (mcube's kernel threads
+#: start at the first parallel call), so forking from the server stays safe.
+#: Missing modules are skipped.
+_PRELOAD = ["numpy", "scipy.ndimage", "scipy.sparse.csgraph", "skimage.measure", "nibabel", "pydicom",
             "mcube.job", "mcube.pipeline", "mcube.io.load", "mcube.io.dicom", "mcube.io.nifti", "mcube.io.itk",
             "mcube.io.mesh_write", "mcube.stages.extract", "mcube.mesh.measure", "mcube.stages.mc_engine",
             "mcube.mesh.deviation", "mcube.mesh.check", "mcube.mesh.selfintersect", "mcube.batch.run"]
 
 
 #: Cases one worker process runs before it is replaced. The first case in a
-#: process pays ~1 s of one-off costs (numba loading its cached kernels, lazy
-#: imports; measured 1.17 s vs 0.12 s for the second 40^3 case), while the
+#: process pays one-off costs (lazy imports, the kernel library's load), while the
 #: memory a finished case leaves behind stays bounded (~600 MB after each
 #: 512x512x134 CT case, reused by the next case) and goes back to the system
 #: when the process is replaced.
