@@ -171,7 +171,7 @@ def test_far_points_take_the_bvh_path_exactly():
     u = rng.normal(size=(300, 3))
     near = CENTER + u / np.linalg.norm(u, axis=1, keepdims=True) * rng.uniform(8.5, 11.5, size=(300, 1))
     far = CENTER + 400.0 * rng.normal(size=(50, 3)) / 1.7  # hundreds of cells away
-    grid = dev._Grid(v, f, dev._face_stats(v, f)[0])
+    grid = dev._Grid(v, f, dev.face_stats(v, f)[0])
     got_near = grid.distances(near)
     assert grid._bvh is None  # all answered by the grid
     got = grid.distances(np.vstack([near, far]))
@@ -238,7 +238,7 @@ def test_one_huge_triangle_does_not_blow_up_the_grid():
     big = CENTER + np.array([[-1000.0, -1000.0, -1000.0], [1000.0, -900.0, 1000.0], [0.0, 1000.0, 0.0]])
     v = np.vstack([a.vertices, big])
     f = np.vstack([a.faces, [[a.n_vertices, a.n_vertices + 1, a.n_vertices + 2]]]).astype(np.int64)
-    grid = dev._Grid(v, f, dev._face_stats(v, f)[0])
+    grid = dev._Grid(v, f, dev.face_stats(v, f)[0])
     assert grid.items.size <= dev._MAX_ITEMS_PER_TRI * (f.shape[0] + 4096)
     rng = np.random.default_rng(4)
     pts = CENTER + rng.normal(scale=25.0, size=(200, 3))
@@ -246,8 +246,15 @@ def test_one_huge_triangle_does_not_blow_up_the_grid():
 
 
 def test_prepared_reference_gives_the_same_figures():
-    """The pipeline prepares the reference in a background thread: same numbers, bit for bit."""
-    from mcube.mesh.deviation import PreparedSurface, prepare_in_background
+    """A reference prepared ahead, also in another thread: same numbers, bit for bit."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from mcube.mesh.deviation import PreparedSurface
+
+    pool = ThreadPoolExecutor(2)
+
+    def prepare_in_background(mesh):
+        return pool.submit(PreparedSurface, mesh)
 
     shape = (30, 30, 30)
     aff = P.centered_affine(shape, (1.0, 0.9, 1.3), (0.0, 0.0, 0.0))
@@ -258,6 +265,7 @@ def test_prepared_reference_gives_the_same_figures():
     ahead = deviation_details(a, b, prepared_b=PreparedSurface(b))
     threaded = deviation_details(a, b, prepared_b=prepare_in_background(b).result())
     both = deviation_details(a, b, prepared_a=prepare_in_background(a).result(), prepared_b=PreparedSurface(b))
+    pool.shutdown()
     assert plain == ahead == threaded == both
     # a preparation made for another sample budget still gives that budget's spacing
     small = deviation_details(a, b, max_samples=2000)

@@ -60,6 +60,7 @@ import numpy as np
 
 from ..errors import UsageError
 from ..model import Mesh
+from ..mesh.bounds import BoundedDeviation as _Deviation, vertex_face_csr as _vertex_face_csr
 from ..mesh.topology import all_corners, largest_span
 
 log = logging.getLogger("mcube")
@@ -726,7 +727,6 @@ def _jit(fn):
 
 #: Compiled helpers. numba resolves globals when it compiles a kernel, so
 #: these are bound (by :func:`_jit`) before any kernel is built.
-_closest_sq_jit = None
 _plane_jit = None
 _add_plane_jit = None
 _edge_error_jit = None
@@ -738,16 +738,11 @@ _collapse_sweep_jit = None
 
 
 def _bind_helpers():
-    global _closest_sq_jit, _plane_jit, _add_plane_jit, _edge_error_jit, _build_refs_jit, _init_kernel_jit
+    global _plane_jit, _add_plane_jit, _edge_error_jit, _build_refs_jit, _init_kernel_jit
     global _ring_topology_jit
     global _collapse_start_jit, _collapse_sweep_jit
     if _edge_error_jit is None:
         from .._numba import numba
-
-        # the exact point-to-triangle distance lives in deviation.py (already compiled there)
-        from ..mesh.deviation import _closest_sq
-
-        _closest_sq_jit = _closest_sq
 
         _plane_jit = numba.njit(cache=True, inline="always")(_plane)
         _add_plane_jit = numba.njit(cache=True, inline="always")(_add_plane)
@@ -758,257 +753,6 @@ def _bind_helpers():
         # nogil: decimate_split calls these two from its threads
         _collapse_start_jit = numba.njit(cache=True, nogil=True)(_collapse_start)
         _collapse_sweep_jit = numba.njit(cache=True, nogil=True)(_collapse_sweep)
-
-
-def surface_samples(vertices: np.ndarray, faces: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """Points covering a triangle mesh: a barycentric lattice on each face.
-
-    Each face is cut into ``m x m`` similar sub-triangles with
-    ``m = ceil(longest edge / spacing)`` (at most 64); the lattice points and
-    the face centroids are returned with the index of the face they lie on.
-
-    Returns
-    -------
-    points : ndarray (P, 3)
-    owner : ndarray (P,) int64
-    cover : float
-        Every point of the surface lies within ``cover`` mm of a sample: a
-        point of a triangle with longest edge ``l`` is within ``l / sqrt(3)``
-        of one of its corners, and sub-triangle edges are ``<= l / m``.
-    """
-    V, F = vertices, faces
-    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-    L = np.max(np.stack([np.linalg.norm(b - a, axis=1), np.linalg.norm(c - b, axis=1),
-                         np.linalg.norm(a - c, axis=1)]), axis=0)
-    m = np.clip(np.ceil(L / spacing), 1, 64).astype(np.int64)
-    cover = float(np.max(L / m) / math.sqrt(3.0)) if F.shape[0] else 0.0
-    vf = np.full(V.shape[0], -1, np.int64)
-    vf[F.ravel()] = np.repeat(np.arange(F.shape[0]), 3)
-    vused = np.flatnonzero(vf >= 0)
-    pts = [V[vused], (a + b + c) / 3.0]
-    owner = [vf[vused], np.arange(F.shape[0])]
-    for mm in np.unique(m):
-        if mm == 1:
-            continue
-        sel = np.flatnonzero(m == mm)
-        i, j = np.meshgrid(np.arange(mm + 1), np.arange(mm + 1), indexing="ij")
-        corner = ((i == 0) & (j == 0)) | ((i == mm) & (j == 0)) | ((i == 0) & (j == mm))
-        ok = (i + j <= mm) & ~corner
-        u = (i[ok] / mm)[None, :, None]
-        w = (j[ok] / mm)[None, :, None]
-        A, B, C = a[sel][:, None, :], b[sel][:, None, :], c[sel][:, None, :]
-        pts.append((A + (B - A) * u + (C - A) * w).reshape(-1, 3))
-        owner.append(np.repeat(sel, int(ok.sum())))
-    return np.concatenate(pts), np.concatenate(owner), cover
-
-
-def _ring_bound_kernel(P, near, rptr, ridx, V, F):  # pragma: no cover - compiled
-    """Distance from each point to the faces around its nearest mesh vertices.
-
-    An exact distance to real faces, hence an upper bound on the distance to
-    the surface (and equal to it whenever the nearest face is in those rings).
-    """
-    n = P.shape[0]
-    out = np.empty(n)
-    for i in range(n):
-        best = np.inf
-        for c in range(near.shape[1]):
-            v = near[i, c]
-            for r in range(rptr[v], rptr[v + 1]):
-                f = ridx[r]
-                d = _closest_sq_jit(P[i, 0], P[i, 1], P[i, 2], V, F[f, 0], F[f, 1], F[f, 2])
-                if d < best:
-                    best = d
-        out[i] = math.sqrt(best)
-    return out
-
-
-def _face_bound_kernel(VA, FA, cand, rep, VB, FB, rptr, ridx, cap, max_depth):  # pragma: no cover - compiled
-    """Upper bound on the distance from every point of each face of A to surface B.
-
-    The distance to one triangle is a convex function, so over a triangle of
-    A it peaks at a corner: ``sup_{x in T} d(x, B) <= min_t max_corners
-    d(corner, t)`` for any face ``t`` of B. A face of A straddling an edge of
-    B is split 1-to-4 (up to ``max_depth`` times) until each piece is bounded
-    by a single face of B - below ``cap``, or tight (within 10 %) when no cap
-    is given. Candidate faces ``t``: the faces of B around the vertex each
-    corner was merged into (``rep``, -1 if unknown) and the faces nearest to
-    the corners (``cand``); when they do not suffice, every face around their
-    vertices (B's vertex-face lists ``rptr``/``ridx``) joins them before any
-    split.
-    """
-    m = FA.shape[0]
-    k = cand.shape[1]
-    out = np.empty(m)
-    cf = np.empty(4096, np.int64)
-    seen = np.full(FB.shape[0], -1, np.int64)
-    Vt = np.empty((3, 3))
-    stack = np.empty((4 * max_depth + 8, 9))
-    sdepth = np.empty(4 * max_depth + 8, np.int64)
-    for f in range(m):
-        nc = 0
-        for cj in range(3):
-            r0 = rep[FA[f, cj]]
-            if r0 >= 0:
-                for r in range(rptr[r0], rptr[r0 + 1]):
-                    t = ridx[r]
-                    if seen[t] != f and nc < cf.shape[0]:
-                        seen[t] = f
-                        cf[nc] = t
-                        nc += 1
-            for ck in range(k):
-                t = cand[FA[f, cj], ck]
-                if seen[t] != f and nc < cf.shape[0]:
-                    seen[t] = f
-                    cf[nc] = t
-                    nc += 1
-        expanded = False
-        for j in range(3):
-            for c in range(3):
-                stack[0, 3 * j + c] = VA[FA[f, j], c]
-        sdepth[0] = 0
-        top = 1
-        worst_f = 0.0
-        while top > 0:
-            top -= 1
-            for j in range(3):
-                for c in range(3):
-                    Vt[j, c] = stack[top, 3 * j + c]
-            depth = sdepth[top]
-            b = np.inf
-            near0 = np.inf
-            near1 = np.inf
-            near2 = np.inf
-            for ci in range(nc):
-                t = cf[ci]
-                d0 = _closest_sq_jit(Vt[0, 0], Vt[0, 1], Vt[0, 2], VB, FB[t, 0], FB[t, 1], FB[t, 2])
-                d1 = _closest_sq_jit(Vt[1, 0], Vt[1, 1], Vt[1, 2], VB, FB[t, 0], FB[t, 1], FB[t, 2])
-                d2 = _closest_sq_jit(Vt[2, 0], Vt[2, 1], Vt[2, 2], VB, FB[t, 0], FB[t, 1], FB[t, 2])
-                w = max(d0, max(d1, d2))
-                if w < b:
-                    b = w
-                near0 = min(near0, d0)
-                near1 = min(near1, d1)
-                near2 = min(near2, d2)
-            b = math.sqrt(b)
-            lo = math.sqrt(max(near0, max(near1, near2)))  # what the corners themselves need
-            if np.isfinite(cap):
-                refine = b > cap
-            else:
-                refine = b > 1.1 * lo + 1e-4
-            if refine and not expanded:
-                expanded = True
-                n0 = nc
-                for ci in range(n0):
-                    for j in range(3):
-                        v = FB[cf[ci], j]
-                        for r in range(rptr[v], rptr[v + 1]):
-                            t = ridx[r]
-                            if seen[t] != f and nc < cf.shape[0]:
-                                seen[t] = f
-                                cf[nc] = t
-                                nc += 1
-                if nc > n0:
-                    top += 1  # evaluate this piece again with the wider set
-                    continue
-            if refine and depth < max_depth:
-                # four children: corner triangles and the middle one
-                for child in range(4):
-                    for j in range(3):
-                        # child vertex j as barycentric mix of parent corners
-                        for c in range(3):
-                            if child < 3:
-                                if j == 0:
-                                    val = Vt[child, c]
-                                else:
-                                    val = 0.5 * (Vt[child, c] + Vt[(child + j) % 3, c])
-                            else:
-                                val = 0.5 * (Vt[j, c] + Vt[(j + 1) % 3, c])
-                            stack[top, 3 * j + c] = val
-                    sdepth[top] = depth + 1
-                    top += 1
-            elif b > worst_f:
-                worst_f = b
-        out[f] = worst_f
-    return out
-
-
-def _vertex_face_csr(F: np.ndarray, nv: int) -> tuple[np.ndarray, np.ndarray]:
-    order = np.argsort(F.ravel(), kind="stable")
-    counts = np.bincount(F.ravel(), minlength=nv)
-    ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-    return ptr, (order // 3).astype(np.int64)
-
-
-class _Deviation:
-    """Two-sided distance between a fixed input mesh A and candidate meshes B.
-
-    * A to B is bounded with certainty, face by face (see
-      :func:`_face_bound_kernel`): no point of A is farther from B.
-    * B to A is measured at lattice samples of B no more than ``spacing``
-      apart (about one input edge), each against the faces around its six
-      nearest input vertices - exact point-to-triangle distances, so every
-      value is an upper bound for its sample; between samples the true value
-      can exceed the maximum by at most the lattice cover (``spacing/sqrt 3``).
-
-    Faces known to be unchanged can be skipped (``a_faces``/``b_faces``
-    masks): they lie on both surfaces.
-    """
-
-    def __init__(self, V: np.ndarray, F: np.ndarray, spacing: float, rptr=None, ridx=None):
-        from scipy.spatial import cKDTree
-
-        self.V, self.F, self.spacing = V, F, spacing
-        self.vtree = cKDTree(V)
-        if rptr is None:
-            rptr, ridx = _vertex_face_csr(F, V.shape[0])
-        self.rptr, self.ridx = rptr, ridx
-
-    def __call__(self, V2: np.ndarray, F2: np.ndarray, cap: float = np.inf,
-                 a_faces: np.ndarray | None = None, b_faces: np.ndarray | None = None,
-                 rep: np.ndarray | None = None) -> float:
-        """The larger of the two directions; stops early once it exceeds ``cap``.
-
-        ``rep``: for each vertex of A, the vertex of B it was merged into (-1
-        or None when unknown) - the first place to look for its nearest face.
-        """
-        from scipy.spatial import cKDTree
-
-        FB = F2 if b_faces is None else F2[b_faces]
-        FA = self.F if a_faces is None else self.F[a_faces]
-        if FB.shape[0] == 0 or FA.shape[0] == 0:
-            return 0.0
-        S, _, _ = surface_samples(V2, FB, self.spacing)
-        _, near = self.vtree.query(S, k=min(6, self.V.shape[0]), workers=2)
-        near = np.asarray(near, np.int64).reshape(S.shape[0], -1)
-        back = float(_jit(_ring_bound_kernel)(S, near, self.rptr, self.ridx, self.V, self.F).max())
-        if back > cap:
-            return back
-        # Candidate faces of B for the corners of A's faces: owners of their nearest samples of B.
-        S2, owner, _ = surface_samples(V2, F2, self.spacing)
-        corners = np.unique(FA)
-        _, ik = cKDTree(S2).query(self.V[corners], k=min(4, S2.shape[0]), workers=2)
-        cand = np.zeros((self.V.shape[0], np.asarray(ik).reshape(len(corners), -1).shape[1]), np.int64)
-        cand[corners] = owner[np.asarray(ik, np.int64).reshape(len(corners), -1)]
-        rptr, ridx = _vertex_face_csr(F2, V2.shape[0])
-        if rep is None:
-            rep = np.full(self.V.shape[0], -1, dtype=np.int64)
-        fwd = float(_jit(_face_bound_kernel)(self.V, np.ascontiguousarray(FA), cand, rep, V2, F2, rptr, ridx,
-                                             float(cap), 4).max())
-        return max(back, fwd)
-
-
-def deviation_mm(vertices_a, faces_a, vertices_b, faces_b, spacing: float | None = None) -> float:
-    """Two-sided distance (mm) between surface A and its simplification B.
-
-    Every point of A is within the returned distance of B (certified, face by
-    face); B is measured at samples ``spacing`` apart (default: A's median
-    edge length). Meant for B close to A (a decimated or smoothed A).
-    """
-    Va, Fa = np.asarray(vertices_a, float), np.asarray(faces_a, np.int64)
-    if spacing is None:
-        spacing = float(np.median(np.linalg.norm(Va[Fa[:, 1]] - Va[Fa[:, 0]], axis=1)))
-    return _Deviation(Va, Fa, spacing)(np.asarray(vertices_b, float), np.asarray(faces_b, np.int64))
 
 
 # ----------------------------------------------------------------------------
