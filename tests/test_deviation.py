@@ -301,3 +301,185 @@ def test_own_order_is_kept_only_when_coherent():
     assert dev._coherent(ov, of) and not np.array_equal(ov, sv)
     d1, d2 = deviation_details(a, b), deviation_details(shuffled, b)
     assert d1.max_mm == pytest.approx(d2.max_mm, abs=1e-12) and d1.mean_mm == pytest.approx(d2.mean_mm, rel=1e-9)
+
+
+# ----------------------------------------------------------------------------
+# the C kernels (native/deviation.c) against plain numpy, and edge cases
+# ----------------------------------------------------------------------------
+
+
+def test_distances_on_edge_case_meshes():
+    rng = np.random.default_rng(21)
+    # one face
+    v = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [0.0, 2.0, 1.0]]) + CENTER
+    f = np.array([[0, 1, 2]])
+    pts = CENTER + rng.normal(scale=3.0, size=(300, 3))
+    np.testing.assert_allclose(point_mesh_distance(pts, v, f), brute_force_distance(pts, v, f), rtol=1e-12,
+                               atol=1e-12)
+    # no faces, no points
+    assert np.all(point_mesh_distance(pts[:5], v, np.zeros((0, 3), int)) == np.inf)
+    assert point_mesh_distance(np.zeros((0, 3)), v, f).shape == (0,)
+    # degenerate faces on a closed surface (a repeated corner, three collinear corners
+    # along an edge, a point) change nothing: each is an attained distance, never below the surface's
+    m = icosphere(2, 10.0)
+    sv, sf = m.vertices, np.asarray(m.faces)
+    a, b = sf[0, 0], sf[0, 1]
+    mid = 0.5 * (sv[a] + sv[b])
+    dv = np.vstack([sv, mid])
+    df = np.vstack([sf, [[a, b, a], [a, b, len(sv)], [b, b, b]]])
+    pts = CENTER + rng.normal(scale=8.0, size=(400, 3))
+    want = brute_force_distance(pts, sv, sf)
+    np.testing.assert_allclose(point_mesh_distance(pts, dv, df), want, rtol=1e-12, atol=1e-12)
+    # huge (but finite) coordinates: the same answers, to the digits the offset leaves
+    far = np.array([3e5, -2e5, 4e5])
+    got = point_mesh_distance(pts + far, sv + far, sf)
+    np.testing.assert_allclose(got, want, atol=1e-7)
+    with pytest.raises(ValueError):
+        point_mesh_distance(pts, sv, sf + len(sv))
+
+
+def test_results_do_not_depend_on_the_thread_count():
+    from mcube import native
+
+    rng = np.random.default_rng(8)
+    a = icosphere(4, 20.0)
+    b = a.copy_with(vertices=a.vertices + rng.normal(scale=0.2, size=a.vertices.shape))
+    pts = CENTER + rng.normal(scale=30.0, size=(5000, 3))  # near and far (BVH) points
+    try:
+        runs = []
+        for n in (1, 2, 3, 7):
+            native.set_threads(n)
+            runs.append((deviation_details(a, b), point_mesh_distance(pts, b.vertices, b.faces)))
+    finally:
+        native.set_threads(None)
+    for d, dist in runs[1:]:
+        assert d == runs[0][0]
+        np.testing.assert_array_equal(dist, runs[0][1])
+
+
+def test_morton_order_kernels_match_numpy():
+    from mcube.mesh import deviation as dev
+
+    rng = np.random.default_rng(9)
+    keys = rng.integers(0, 1 << 30, size=5000)
+    keys[::7] = keys[0]  # ties: the sort is stable
+    np.testing.assert_array_equal(dev._radix_argsort(keys), np.argsort(keys, kind="stable"))
+    assert dev._radix_argsort(np.zeros(0, dtype=np.int64)).shape == (0,)
+
+    x = rng.normal(scale=50.0, size=(3000, 3))
+    x[5] = [np.nan, 0.0, 0.0]
+    lo, inv = dev._morton_frame(x)
+    ok = np.isfinite(x).all(axis=1)
+    np.testing.assert_array_equal(lo, x[ok].min(axis=0))
+    assert inv == pytest.approx(1023.0 / (x[ok].max(axis=0) - x[ok].min(axis=0)).max(), rel=1e-15)
+    cells = np.where((x - lo) * inv > 0, np.minimum((x - lo) * inv, 1023), 0)
+    cells = np.nan_to_num(cells).astype(np.int64)
+    want = np.zeros(len(x), dtype=np.int64)
+    for bit in range(10):
+        for axis in range(3):
+            want |= ((cells[:, axis] >> bit) & 1) << (3 * bit + axis)
+    np.testing.assert_array_equal(dev._morton_keys(x, lo, inv), want)
+    assert dev._morton_frame(np.full((2, 3), np.nan))[1] == 1.0
+
+    # renumbering keeps every triangle (corner order included), only the numbers change
+    m = icosphere(2)
+    v, f = np.ascontiguousarray(m.vertices), np.ascontiguousarray(m.faces, dtype=np.int64)
+    ov, of = dev._spatial_order(v, f)
+    assert sorted(map(tuple, ov[of].reshape(-1, 9).round(12))) == sorted(map(tuple, v[f].reshape(-1, 9).round(12)))
+    np.testing.assert_array_equal(np.sort(ov, axis=0), np.sort(v, axis=0))
+
+
+def _spacing_reference(longest, budget):
+    """The sampling budget's bisection in plain Python (as the numba kernel had it)."""
+    def over(c, h):
+        total = 0.0
+        for x in c:
+            n = max(1.0, math.ceil(x / h))
+            total += (n + 1.0) * (n + 2.0) / 2.0 - 3.0
+            if total > budget:
+                return True
+        return False
+
+    lo, hi = 1e-6, float(np.max(longest)) + 1e-6
+    if not over(longest, lo):
+        return lo
+    cand = longest
+    while hi / lo > 1.02:
+        mid = math.sqrt(lo * hi)
+        if not over(cand, mid):
+            hi = mid
+        else:
+            lo = mid
+            cand = cand[cand > lo]
+    return hi
+
+
+def test_per_face_kernels_match_numpy():
+    from mcube.mesh import deviation as dev
+
+    rng = np.random.default_rng(10)
+    v = rng.normal(scale=5.0, size=(60, 3))
+    f = rng.integers(0, 60, size=(200, 3))
+    f[:3] = [[1, 1, 2], [4, 4, 4], [5, 6, 5]]  # degenerate faces
+    longest, first, area = dev.face_stats(v, f)
+    e = [np.linalg.norm(v[f[:, (k + 1) % 3]] - v[f[:, k]], axis=1) for k in range(3)]
+    np.testing.assert_allclose(longest, np.max(e, axis=0), rtol=1e-15)
+    np.testing.assert_allclose(first, e[0], rtol=1e-15)
+    cr = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    np.testing.assert_allclose(area, 0.5 * np.linalg.norm(cr, axis=1), rtol=1e-12, atol=1e-12)
+    assert area[1] == 0 and longest[1] == 0
+
+    for budget in (0, 50, 2000, 10**9):
+        assert dev._spacing_for_budget(longest, budget) == _spacing_reference(longest, budget)
+
+    n = rng.integers(1, 6, size=len(f))
+    pts, owner = dev.lattice_points(v, f, n)
+    want_p, want_o = [], []
+    for t in range(len(f)):
+        for i in range(n[t] + 1):
+            for j in range(n[t] + 1 - i):
+                if (i, j) in ((0, 0), (n[t], 0), (0, n[t])):
+                    continue
+                u, w = i / n[t], j / n[t]
+                want_p.append((1.0 - u - w) * v[f[t, 0]] + u * v[f[t, 1]] + w * v[f[t, 2]])
+                want_o.append(t)
+    np.testing.assert_array_equal(pts, np.array(want_p).reshape(-1, 3))
+    np.testing.assert_array_equal(owner, want_o)
+    assert dev.lattice_points(v, f, np.ones(len(f), dtype=np.int64))[0].shape == (0, 3)
+
+    dist_v = rng.uniform(size=len(v))
+    dist_l = rng.uniform(size=len(pts))
+    weighted, total, plain = dev._quadrature(f, n, dist_v, owner, dist_l, area)
+    face_mean = (dist_v[f].sum(axis=1) + np.bincount(owner, dist_l, minlength=len(f))) / ((n + 1) * (n + 2) // 2)
+    assert weighted == pytest.approx((face_mean * area).sum(), rel=1e-12)
+    assert total == pytest.approx(area.sum(), rel=1e-12) and plain == pytest.approx(face_mean.mean(), rel=1e-12)
+
+    tb, lo, hi = dev._triangle_boxes(v, f)
+    np.testing.assert_array_equal(tb, np.hstack([v[f].min(axis=1), v[f].max(axis=1)]))
+    np.testing.assert_array_equal(lo, v[f].reshape(-1, 3).min(axis=0))
+    np.testing.assert_array_equal(hi, v[f].reshape(-1, 3).max(axis=0))
+
+
+def test_grid_lists_every_triangle_in_every_cell_its_box_touches():
+    from mcube.mesh import deviation as dev
+
+    rng = np.random.default_rng(12)
+    m = icosphere(2, 10.0)
+    v = np.ascontiguousarray(m.vertices + rng.normal(scale=0.5, size=m.vertices.shape))
+    f = np.ascontiguousarray(m.faces, dtype=np.int64)
+    g = dev._Grid(v, f, dev.face_stats(v, f)[0])
+    eps = 1e-9 * g.cell
+    cells = {}
+    for t in range(len(f)):
+        c0 = np.clip(np.floor((g.tri_box[t, :3] - eps - g.origin) / g.cell), 0, g.dims - 1).astype(int)
+        c1 = np.clip(np.floor((g.tri_box[t, 3:] + eps - g.origin) / g.cell), 0, g.dims - 1).astype(int)
+        for ix in range(c0[0], c1[0] + 1):
+            for iy in range(c0[1], c1[1] + 1):
+                for iz in range(c0[2], c1[2] + 1):
+                    cells.setdefault((ix, iy, iz), []).append(t)
+    assert g.items.size == sum(len(x) for x in cells.values())
+    _, d1, d2 = (g.dims + 3) >> 2
+    for (ix, iy, iz), want in cells.items():
+        slot = g.blockmap[((ix >> 2) * d1 + (iy >> 2)) * d2 + (iz >> 2)]
+        b = (int(slot) << 6) | ((ix & 3) << 4) | ((iy & 3) << 2) | (iz & 3)
+        assert list(g.items[g.start[b]:g.start[b + 1]]) == want

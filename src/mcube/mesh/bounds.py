@@ -65,6 +65,8 @@ def surface_samples(vertices: np.ndarray, faces: np.ndarray, spacing: float) -> 
     """
     V = np.ascontiguousarray(vertices, dtype=np.float64).reshape(-1, 3)
     F = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
+    if F.size and (F.min() < 0 or F.max() >= V.shape[0]):
+        raise IndexError(f"face indices must lie in [0, {V.shape[0]}); got {F.min()}..{F.max()}")
     longest = face_stats(V, F)[0]
     m = np.clip(np.ceil(longest / spacing), 1, MAX_DIVISIONS).astype(np.int64)
     cover = float(np.max(longest / m) / math.sqrt(3.0)) if F.shape[0] else 0.0

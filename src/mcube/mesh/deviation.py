@@ -37,7 +37,7 @@ get storage; O(M) to build, where the kd-ordered BVH of
 :mod:`mcube.mesh.selfintersect` took 0.1-0.25 s per side). A query starts from an
 attained distance -- the triangle nearest to the previous sample, improved
 by the sample's own cell, scanned nearest box first (and by up to
-:data:`_RINGS` rings of cells when that cell is empty) -- and then visits
+two rings of cells when that cell is empty) -- and then visits
 exactly the cells within that distance, skipping cells and triangle boxes
 farther than the best so far. Every triangle nearer than the start distance
 has a point, and hence a binned cell, inside that range, so the result is
@@ -53,11 +53,14 @@ Measured on the CT bone surface (424 k decimated vs 848 k raw faces, 1.39 M
 samples): 3.1-3.9x faster than the BVH-only search, with bit-identical
 maxima and means equal to 2e-14.
 
-The kernels are C (:mod:`mcube.native`, ``native/deviation.c``); the two
-searches run on all cores through :func:`mcube.native.parallel`. The grid
+The kernels are C (:mod:`mcube.native`, ``native/deviation.c``). The two
+searches run on all cores through :func:`mcube.native.parallel`, and the two
+sides are prepared at once (their kernels are serial, O(M)). The grid
 search carries its start bound from one point to the next within fixed
-chunks of :data:`_CHUNKS` (not per thread), and the mean is summed in one
-fixed order, so the figures do not depend on the number of threads.
+chunks of :data:`_CHUNKS` (not per thread; the threads take every n-th
+chunk, which balances them where the work varies along the surface), and
+the mean is summed in one fixed order, so the figures do not depend on the
+number of threads.
 (trimesh.proximity was not an option: it needs rtree, which is not
 installed.)
 """
@@ -69,7 +72,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..model import Mesh
-from ..native import F64, I32, I64, U8, f64, i64, kernel, parallel
+from ..native import F64, I32, I64, U8, f64, i64, kernel, parallel, threads
 from .topology import all_corners, finite_rows
 
 #: A query whose search range spans more grid cells than this goes to the BVH.
@@ -78,13 +81,9 @@ _MAX_CELLS = 512
 _MAX_BLOCKS = 4_000_000
 #: Cap on grid entries per triangle (measured 2-4 on marching-cubes surfaces).
 _MAX_ITEMS_PER_TRI = 16
-#: Longest own-cell list sorted by box distance first (longer ones are scanned plainly).
-_SCRATCH = 256
-#: Rings of cells searched for a start bound when the previous point's is poor.
-_RINGS = 2
 #: Grid cell edge as a multiple of the target's mean longest triangle edge.
 _CELL_FACTOR = 1.0
-#: Chunks of consecutive query points per parallel task (each chunk carries
+#: Chunks of consecutive query points of the grid search (each chunk carries
 #: its previous-nearest-triangle bound from one point to the next).
 _CHUNKS = 64
 
@@ -167,8 +166,11 @@ def deviation_details(mesh_a: Mesh, mesh_b: Mesh, *, samples_per_mm2: float | No
         raise ValueError("surface deviation needs two non-empty meshes")
     if samples_per_mm2 is not None and not samples_per_mm2 > 0:
         raise ValueError(f"samples_per_mm2 must be positive, got {samples_per_mm2}")
-    a = prepared_a if prepared_a is not None else PreparedSurface(mesh_a, max_samples)
-    b = prepared_b if prepared_b is not None else PreparedSurface(mesh_b, max_samples)
+    if prepared_a is None and prepared_b is None:  # both at once: their kernels are serial
+        a, b = parallel(lambda s, e: PreparedSurface((mesh_a, mesh_b)[s], max_samples), 2, chunks=2)
+    else:
+        a = prepared_a if prepared_a is not None else PreparedSurface(mesh_a, max_samples)
+        b = prepared_b if prepared_b is not None else PreparedSurface(mesh_b, max_samples)
     if samples_per_mm2 is not None:
         h = 1.0 / np.sqrt(samples_per_mm2)
     else:
@@ -456,11 +458,14 @@ def _grid_nearest(P, V, F, TB, origin, cell, dims, blockmap, start, items, max_c
     origin = np.ascontiguousarray(origin, dtype=np.float64)
     dims = np.ascontiguousarray(dims, dtype=np.int64)
 
-    def run(c0, c1):
-        _grid_nearest_k(P, n, V, F, TB, origin, float(cell), dims, blockmap, start, items, int(max_cells),
-                        int(nchunk), c0, c1, out, ok)
+    nt = max(1, min(threads(), int(nchunk)))
 
-    parallel(run, int(nchunk))
+    def run(s, e):  # threads s..e-1 of nt, each taking every nt-th chunk
+        for first in range(s, e):
+            _grid_nearest_k(P, n, V, F, TB, origin, float(cell), dims, blockmap, start, items, int(max_cells),
+                            int(nchunk), first, nt, out, ok)
+
+    parallel(run, nt, chunks=nt)
     return out, ok.view(bool)
 
 

@@ -468,10 +468,12 @@ static void scan_ring(double px, double py, double pz, const Grid *g, i64 cx, i6
 }
 
 /* Squared distance from each point to its nearest triangle (out) and whether
- * it is final (ok), for the points of chunks [c0, c1) of `nchunk` chunks of
- * ceil(n / nchunk) consecutive points. Start bound: the previous point's
- * nearest triangle (carried within a chunk, so the result does not depend on
- * how chunks are spread over threads) and the point's own cell, then up to
+ * it is final (ok), for the points of chunks c0, c0 + cstep, ... of `nchunk`
+ * chunks of ceil(n / nchunk) consecutive points (interleaved chunks balance
+ * the threads where the work varies along the surface). Start bound: the
+ * previous point's nearest triangle (carried within a chunk, so the result
+ * does not depend on how chunks are spread over threads) and the point's own
+ * cell, then up to
  * RINGS rings of cells; then every cell within the bound. Every triangle
  * nearer than the bound has a point, hence a binned cell, inside that range,
  * so the result is exact. Points whose range exceeds max_cells cells are left
@@ -479,14 +481,14 @@ static void scan_ring(double px, double py, double pz, const Grid *g, i64 cx, i6
  * bound, or inf). */
 MC_EXPORT DEV_HOT void dev_grid_nearest(const double *P, i64 n, const double *V, const i64 *F, const double *TB,
                                 const double *origin, double cell, const i64 *dims, const i32 *blockmap,
-                                const i64 *start, const i32 *items, i64 max_cells, i64 nchunk, i64 c0, i64 c1,
+                                const i64 *start, const i32 *items, i64 max_cells, i64 nchunk, i64 c0, i64 cstep,
                                 double *out, u8 *ok)
 {
     Grid g = {V, TB, origin, F, dims, start, blockmap, items, cell};
     double eps = 1e-9 * cell, ox = origin[0], oy = origin[1], oz = origin[2];
     double scratch[SCRATCH];
     i64 step = (n + nchunk - 1) / nchunk;
-    for (i64 ci = c0; ci < c1; ci++) {
+    for (i64 ci = c0; ci < nchunk; ci += cstep) {
         i64 prev = -1;
         i64 end = imin((ci + 1) * step, n);
         for (i64 i = ci * step; i < end; i++) {
