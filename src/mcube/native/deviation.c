@@ -14,10 +14,10 @@
 #include "mcube_native.h"
 
 /* The hot kernels are also compiled for AVX2 and picked at load time where
- * the toolchain can (GCC, x86-64, glibc's ifunc): the baseline x86-64 target
- * has only two-operand SSE, and the extra register copies made the search
- * ~30 % slower than numba's code for the host CPU. AVX2 without FMA (no
- * contraction either way): the results are the same bit for bit. */
+ * the toolchain can (GCC, x86-64, glibc's ifunc): built for the baseline
+ * x86-64 target (SSE2) the grid search ran ~30 % slower than numba's code
+ * for the host CPU, built with AVX as fast or faster. AVX2 without FMA (and
+ * no contraction either way): the results are the same bit for bit. */
 #if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__ELF__) && defined(__GLIBC__)
 #define DEV_HOT __attribute__((target_clones("avx2", "default")))
 #else
