@@ -16,6 +16,7 @@ import pytest
 
 from meshes import closed_manifold, sdf_mesh, vol
 from phantoms import rotation, torus_sdf
+from mcube.stages import collapse
 from mcube.stages import decimate as dec
 from mcube.stages import decimate_split as split
 from mcube.stages.collapse import plane_quadrics
@@ -162,7 +163,7 @@ def _cube_sphere(n=24):
 def test_input_defects_from_slab_counts_are_exact():
     """Closed input: counted from the slabs alone; any defect, on the seam or off it, is found."""
     V, F = _cube_sphere()
-    from mcube.stages.decimate import _defects
+    from mcube.stages.collapse import _defects
 
     calls = []
 
@@ -179,11 +180,11 @@ def test_input_defects_from_slab_counts_are_exact():
         for r in range(2):
             ids, Vr, Fr, lockr, _ = split._slab_kernel(V, F_, lab, vmask, r, np.zeros(V.shape[0], bool),
                                                       np.zeros((0, 10)))
-            counts.append(dec.Collapse(Vr, Fr, lockr, 7.0).counts)
+            counts.append(collapse.Collapse(Vr, Fr, lockr, 7.0).counts)
         return split._input_defects(F_, V.shape[0], lab, seam, counts, counted), seam, lab
 
     d, seam, lab = run(F)
-    assert d == dec._Defects(0, 0, 0, 0) and calls == []  # no whole-mesh count needed
+    assert d == collapse._Defects(0, 0, 0, 0) and calls == []  # no whole-mesh count needed
     assert seam.sum() > 20
     on_seam = np.flatnonzero(seam[F].sum(axis=1) >= 2)[0]
     off_seam = np.flatnonzero(~seam[F].any(axis=1))[0]

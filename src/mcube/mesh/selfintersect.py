@@ -67,7 +67,7 @@ from functools import lru_cache
 import numpy as np
 
 from ..native import F64, I64, U8, f64, i64, kernel, parallel
-from .bvh import LEAF, TriangleBVH, checked_faces  # noqa: F401  (LEAF: re-exported for old imports)
+from .bvh import TriangleBVH, checked_faces
 from .topology import Incidence, canonical_vertex_ids, vertex_face_incidence
 
 __all__ = ["count_self_intersections", "self_intersections", "star_vertices", "triangles_intersect"]
