@@ -133,7 +133,15 @@ def run_extract(input_path: str | Path, output: str | Path | None, opts: Extract
     load_s = time.perf_counter() - t0
     targets, multi = _targets(volume, opts)
     plan = plan_outputs(input_path, output, multi, report, fmt)
-    for p in _planned_files(plan, targets):
+    planned = _planned_files(plan, targets)
+    existing = [p for p in planned if p.exists()]
+    if existing and not overwrite:
+        from .errors import OutputError
+
+        shown = ", ".join(str(p) for p in existing[:3]) + (f" and {len(existing) - 3} more" if len(existing) > 3 else "")
+        raise OutputError(f"{shown} already exist{'s' if len(existing) == 1 else ''}; pass --overwrite to replace "
+                          f"{'it' if len(existing) == 1 else 'them'}, or write elsewhere with -o")
+    for p in planned:
         check_writable(p, overwrite)
     results: list[Result] = []
     label_targets = [t for t in targets if t.label is not None and t.volume is volume]
@@ -187,15 +195,15 @@ def run_extract(input_path: str | Path, output: str | Path | None, opts: Extract
 
 
 def _planned_files(plan: OutputPlan, targets: list[Target]) -> list[Path]:
-    files = [plan.report_path]
+    """The files the job writes: the mesh(es), then the report."""
     if plan.mesh_path is not None:
-        files.append(plan.mesh_path)
+        files = [plan.mesh_path]
     else:
         from .labels import safe_filename
 
         names = [t.name or f"label_{t.label}" for t in targets]
-        files += [plan.folder / f"{n}{plan.ext}" for n in _unique_safe(names, safe_filename)]
-    return files
+        files = [plan.folder / f"{n}{plan.ext}" for n in _unique_safe(names, safe_filename)]
+    return files + [plan.report_path]
 
 
 def _unique_safe(names, safe_filename):
