@@ -3,6 +3,7 @@ brute force, the sampling's cover, and the two-sided figure on known answers."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.spatial import cKDTree
 
 from mcube.mesh import bounds
@@ -88,15 +89,18 @@ def test_face_bound_certifies_every_point_of_each_face():
     np.testing.assert_array_equal(one, bound)
 
 
-def test_bounded_deviation_known_answers():
+def test_face_errors_known_answers():
     m = icosphere(3, 10.0)
     v, f = np.ascontiguousarray(m.vertices), np.ascontiguousarray(m.faces, dtype=np.int64)
     spacing = float(np.median(np.linalg.norm(v[f[:, 1]] - v[f[:, 0]], axis=1)))
-    dev = bounds.BoundedDeviation(v, f, spacing)
-    assert dev(v, f) < 1e-12
+    fe = bounds.FaceErrors(v, f, spacing)
+    every = np.ones(len(f), dtype=bool)
+    ea, eb = fe.errors(v, f, every, every)
+    assert ea.max() < 1e-12 and eb.max() < 1e-12
     grown = CENTER + 1.01 * (v - CENTER)  # every vertex 0.1 mm out
-    d = dev(grown, f)
-    assert 0.1 - 1e-9 <= d <= 0.1 * 1.1 + 1e-4  # certified, and within the 10 % refinement
-    assert dev(grown, f, cap=0.05) > 0.05  # stops early past the cap
-    unchanged = np.zeros(len(f), dtype=bool)
-    assert dev(grown, f, a_faces=unchanged, b_faces=unchanged) == 0.0
+    ea, eb = fe.errors(grown, f, every, every)
+    assert 0.099 <= ea.max() <= 0.1 + 1e-3 and ea.min() > 0.09  # (A's corners are 0.1 mm inside B's flat faces)
+    assert eb.max() == pytest.approx(0.1, abs=2e-3) and eb.min() > 0.09  # every face of B is 0.1 mm out
+    none = np.zeros(len(f), dtype=bool)
+    ea, eb = fe.errors(grown, f, none, none)
+    assert not ea.any() and not eb.any()

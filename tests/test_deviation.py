@@ -171,7 +171,7 @@ def test_far_points_take_the_bvh_path_exactly():
     u = rng.normal(size=(300, 3))
     near = CENTER + u / np.linalg.norm(u, axis=1, keepdims=True) * rng.uniform(8.5, 11.5, size=(300, 1))
     far = CENTER + 400.0 * rng.normal(size=(50, 3)) / 1.7  # hundreds of cells away
-    grid = dev._Grid(v, f, dev.face_stats(v, f)[0])
+    grid = dev.TriangleGrid(v, f, dev.face_stats(v, f)[0])
     got_near = grid.distances(near)
     assert grid._bvh is None  # all answered by the grid
     got = grid.distances(np.vstack([near, far]))
@@ -238,7 +238,7 @@ def test_one_huge_triangle_does_not_blow_up_the_grid():
     big = CENTER + np.array([[-1000.0, -1000.0, -1000.0], [1000.0, -900.0, 1000.0], [0.0, 1000.0, 0.0]])
     v = np.vstack([a.vertices, big])
     f = np.vstack([a.faces, [[a.n_vertices, a.n_vertices + 1, a.n_vertices + 2]]]).astype(np.int64)
-    grid = dev._Grid(v, f, dev.face_stats(v, f)[0])
+    grid = dev.TriangleGrid(v, f, dev.face_stats(v, f)[0])
     assert grid.items.size <= dev._MAX_ITEMS_PER_TRI * (f.shape[0] + 4096)
     rng = np.random.default_rng(4)
     pts = CENTER + rng.normal(scale=25.0, size=(200, 3))
@@ -467,7 +467,7 @@ def test_grid_lists_every_triangle_in_every_cell_its_box_touches():
     m = icosphere(2, 10.0)
     v = np.ascontiguousarray(m.vertices + rng.normal(scale=0.5, size=m.vertices.shape))
     f = np.ascontiguousarray(m.faces, dtype=np.int64)
-    g = dev._Grid(v, f, dev.face_stats(v, f)[0])
+    g = dev.TriangleGrid(v, f, dev.face_stats(v, f)[0])
     eps = 1e-9 * g.cell
     cells = {}
     for t in range(len(f)):

@@ -1,21 +1,21 @@
 """Certified two-sided distance between a mesh and its simplification (decimation's ``max_error_mm``).
 
-:func:`mcube.stages.decimate.decimate` bisects on the face count and asks,
-for every candidate, whether it stays within the bound: a question about
-one fixed input A against many outputs B that differ from A only where
-collapses happened, so it is answered differently from
-:mod:`mcube.mesh.deviation` (which measures two arbitrary surfaces):
+:func:`mcube.stages.decimate.decimate` asks where a decimation B of an
+input A is farther from A than allowed, face by face, and after undoing the
+collapses there asks again about the faces that changed: a question about
+one fixed input against outputs that differ from it only where collapses
+happened, so it is answered differently from :mod:`mcube.mesh.deviation`
+(which measures two arbitrary surfaces):
 
 * **A to B is bounded with certainty**, face by face: the distance to one
   triangle is convex, so over a face of A it peaks at a corner, and
   ``min_t max_corners d(corner, t)`` over faces ``t`` of B bounds every point
   of the face; faces straddling an edge of B are split until one face of B
   suffices (``dev_face_bound`` in ``native/deviation.c``).
-* **B to A is measured** at lattice samples of B about one input edge apart,
-  each against the faces around its six nearest input vertices: exact
-  point-to-triangle distances to real faces, so every value is an upper
-  bound for its sample; between samples the true value can exceed the
-  maximum by at most the lattice cover (``spacing / sqrt 3``).
+* **B to A is measured** at lattice samples of B about one input edge apart
+  (corners included), exactly, on A's nearest-triangle grid; between samples
+  the true value can exceed the maximum by at most the lattice cover
+  (``spacing / sqrt 3``).
 
 Faces known to be unchanged are skipped: they lie on both surfaces.
 
@@ -32,7 +32,7 @@ import math
 
 import numpy as np
 
-from ..native import F64, I64, f64, i64, kernel, parallel, threads
+from ..native import F64, I64, f64, i64, kernel, parallel
 from .deviation import face_stats, lattice_points
 
 #: Largest number of lattice divisions of one face edge in :func:`surface_samples`.
@@ -133,57 +133,46 @@ def face_bound(VA, FA, cand, rep, VB, FB, rptr, ridx, cap: float = np.inf, max_d
     return out
 
 
-class BoundedDeviation:
-    """Two-sided distance between a fixed input mesh A and candidate meshes B (see the module docs).
+class FaceErrors:
+    """Per-face two-sided distances between a fixed input mesh A and candidate decimations B of it.
 
-    ``spacing``: the lattice spacing of B's samples (about one input edge);
-    ``rptr``/``ridx``: A's vertex-face lists when the caller has them.
+    For the error-bounded decimation, which needs to know *where* a candidate
+    is too far from its input, not only how far: for each face asked about,
+    the largest exact distance from its samples - its corners, centroid and a
+    lattice about one input edge apart (:func:`surface_samples`) - to the
+    other surface, found on that surface's nearest-triangle grid
+    (:mod:`mcube.mesh.deviation`; A's is built once). Between samples the
+    distance can exceed a face's figure by at most the lattice cover, as for
+    the report's deviation. (A certified bound for A's faces,
+    :func:`face_bound`, costs 18 s on the 828 k-face pancreas bone against
+    0.6 s for both sampled directions: faces that straddle an edge of B need
+    splitting to be certified.)
     """
 
-    def __init__(self, V: np.ndarray, F: np.ndarray, spacing: float, rptr=None, ridx=None):
-        from scipy.spatial import cKDTree
+    def __init__(self, V: np.ndarray, F: np.ndarray, spacing: float):
+        from .deviation import TriangleGrid
 
         self.V = np.ascontiguousarray(V, dtype=np.float64)
         self.F = np.ascontiguousarray(F, dtype=np.int64)
-        self.spacing = spacing
-        self.vtree = cKDTree(self.V)
-        if rptr is None:
-            rptr, ridx = vertex_face_csr(self.F, self.V.shape[0])
-        self.rptr = np.ascontiguousarray(rptr, dtype=np.int64)
-        self.ridx = np.ascontiguousarray(ridx, dtype=np.int64)
+        self.spacing = float(spacing)
+        self.grid = TriangleGrid(self.V, self.F, face_stats(self.V, self.F)[0])
 
-    def __call__(self, V2: np.ndarray, F2: np.ndarray, cap: float = np.inf,
-                 a_faces: np.ndarray | None = None, b_faces: np.ndarray | None = None,
-                 rep: np.ndarray | None = None) -> float:
-        """The larger of the two directions; stops early once it exceeds ``cap``.
-
-        ``a_faces``/``b_faces``: masks of the faces of A and B to measure (the
-        others are unchanged). ``rep``: for each vertex of A, the vertex of B
-        it was merged into (-1 or None when unknown) - the first place to look
-        for its nearest face.
-        """
-        from scipy.spatial import cKDTree
+    def errors(self, V2: np.ndarray, F2: np.ndarray, a_faces: np.ndarray,
+               b_faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(err_a, err_b)``: one value per face of A and of B (0 where not asked: masks ``a_faces``, ``b_faces``)."""
+        from .deviation import TriangleGrid
 
         V2 = np.ascontiguousarray(V2, dtype=np.float64)
         F2 = np.ascontiguousarray(F2, dtype=np.int64)
-        FB = F2 if b_faces is None else F2[b_faces]
-        FA = self.F if a_faces is None else self.F[a_faces]
-        if FB.shape[0] == 0 or FA.shape[0] == 0:
-            return 0.0
-        S, _, _ = surface_samples(V2, FB, self.spacing)
-        _, near = self.vtree.query(S, k=min(6, self.V.shape[0]), workers=threads())
-        back = float(ring_bound(S, near, self.rptr, self.ridx, self.V, self.F).max())
-        if back > cap:
-            return back
-        # Candidate faces of B for the corners of A's faces: owners of their nearest samples of B.
-        S2, owner, _ = surface_samples(V2, F2, self.spacing)
-        corners = np.unique(FA)
-        _, ik = cKDTree(S2).query(self.V[corners], k=min(4, S2.shape[0]), workers=threads())
-        ik = np.asarray(ik, np.int64).reshape(len(corners), -1)
-        cand = np.zeros((self.V.shape[0], ik.shape[1]), np.int64)
-        cand[corners] = owner[ik]
-        rptr, ridx = vertex_face_csr(F2, V2.shape[0])
-        if rep is None:
-            rep = np.full(self.V.shape[0], -1, dtype=np.int64)
-        fwd = float(face_bound(self.V, FA, cand, rep, V2, F2, rptr, ridx, float(cap), MAX_DEPTH).max())
-        return max(back, fwd)
+        err_a = np.zeros(self.F.shape[0])
+        err_b = np.zeros(F2.shape[0])
+        fb = np.flatnonzero(b_faces)
+        if fb.size:
+            pts, owner, _ = surface_samples(V2, F2[fb], self.spacing)
+            np.maximum.at(err_b, fb[owner], self.grid.distances(np.ascontiguousarray(pts)))
+        fa = np.flatnonzero(a_faces)
+        if fa.size and F2.shape[0]:
+            grid_b = TriangleGrid(V2, F2, face_stats(V2, F2)[0])
+            pts, owner, _ = surface_samples(self.V, self.F[fa], self.spacing)
+            np.maximum.at(err_a, fa[owner], grid_b.distances(np.ascontiguousarray(pts)))
+        return err_a, err_b

@@ -146,7 +146,7 @@ class PreparedSurface:
             raise ValueError("surface deviation needs two non-empty meshes")
         self.v, self.f = _spatial_order(*_finite(mesh))
         self.longest, self.first_edge, self.area = face_stats(self.v, self.f)
-        self.grid = _Grid(self.v, self.f, self.longest)
+        self.grid = TriangleGrid(self.v, self.f, self.longest)
         self.median_edge = _median(self.first_edge)
         self.max_samples = max_samples
         self.budget_spacing = _spacing_for_budget(self.longest, max_samples)
@@ -207,14 +207,14 @@ def point_mesh_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndar
     v, f = _spatial_order(v, f)
     order = _radix_argsort(_morton_keys(pts, *_morton_frame(v)))
     out = np.empty(pts.shape[0])
-    out[order] = _Grid(v, f, face_stats(v, f)[0]).distances(np.ascontiguousarray(pts[order]))
+    out[order] = TriangleGrid(v, f, face_stats(v, f)[0]).distances(np.ascontiguousarray(pts[order]))
     return out
 
 
 # --------------------------------------------------------------------------
 
 
-class _Grid:
+class TriangleGrid:
     """Uniform grid over a mesh's triangles (lists per 4x4x4 block), with a BVH fallback built on demand."""
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, longest: np.ndarray):

@@ -357,7 +357,7 @@ MC_EXPORT int dec_init(DecState *s, int have_q, i64 *counts)
  * edge slots of faces with the count at which they were refused, and a
  * repeat (which would be refused again) is skipped. */
 MC_EXPORT int dec_sweep(DecState *s, i64 it, double agg, i64 stop_at, double cos2_fold, double cos2_turn,
-                        double min_n2)
+                        double min_n2, double max_err2)
 {
     double *V = s->V, *Q = s->Q, *err = s->err, *ebuf = s->ebuf;
     i32 *F = s->F, *vstart = s->vstart, *vcount = s->vcount, *refs = s->refs;
@@ -371,6 +371,13 @@ MC_EXPORT int dec_sweep(DecState *s, i64 it, double agg, i64 stop_at, double cos
         used = build_refs(F, m, falive, n, vstart, vcount, refs);
     memset(dirty, 0, (size_t)m);
     double thr = 1e-9 * pow(it + 3.0, agg);
+    /* max_err2 > 0: no collapse whose quadric error (the sum of squared
+     * distances to the cluster's input planes) exceeds it - every input plane
+     * of a cluster then passes within sqrt(max_err2) of its vertex. Once the
+     * threshold is capped, a sweep that collapses nothing ends the run. */
+    int capped = max_err2 > 0.0 && thr >= max_err2;
+    if (capped)
+        thr = max_err2;
     i64 n_coll = 0;
     int waiting = 0;
     i64 k = 0;
@@ -609,7 +616,7 @@ MC_EXPORT int dec_sweep(DecState *s, i64 it, double agg, i64 stop_at, double cos
     st[3] = n_alive;
     st[4] = k;
     st[5] = clock;
-    return n_coll > 0 || waiting;
+    return n_coll > 0 || (waiting && !capped);
 }
 
 /* For each of the n0 input vertices, the current vertex (of nh) whose

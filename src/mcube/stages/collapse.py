@@ -51,7 +51,7 @@ class _State(ctypes.Structure):
 
 _STATE = ctypes.POINTER(_State)
 _dec_init = kernel("dec_init", [_STATE, ctypes.c_int, I64], ctypes.c_int)
-_dec_sweep = kernel("dec_sweep", [_STATE, i64, ctypes.c_double, i64, ctypes.c_double, ctypes.c_double,
+_dec_sweep = kernel("dec_sweep", [_STATE, i64, ctypes.c_double, i64, ctypes.c_double, ctypes.c_double, ctypes.c_double,
                                   ctypes.c_double], ctypes.c_int)
 _dec_cluster_rep = kernel("dec_cluster_rep", [I64, I64, i64, I64, i64, I64])
 _dec_cluster_quadrics = kernel("dec_cluster_quadrics", [F64, I64, i64, I64, F64])
@@ -143,13 +143,14 @@ def _angles() -> tuple[float, float]:
     return math.cos(math.radians(MAX_FOLD_DEG)) ** 2, math.cos(math.radians(MAX_TURN_DEG)) ** 2
 
 
-def _run(V0, F0, frozen, target, agg, Q0=None, min_n2=None) -> _Run:
+def _run(V0, F0, frozen, target, agg, Q0=None, min_n2=None, max_err2=0.0) -> _Run:
     """Decimate copies of the (compacted, centred) input to ``target`` faces.
 
     ``defects_in`` of the result: the input's edge defects (non-manifold
-    vertices not counted).
+    vertices not counted). ``max_err2`` > 0: no collapse whose quadric error
+    exceeds it (the run may then stop short of the target).
     """
-    c = Collapse(V0, F0, frozen, agg, Q0, min_n2)
+    c = Collapse(V0, F0, frozen, agg, Q0, min_n2, max_err2=max_err2)
     for it in range(MAX_SWEEPS):
         if c.alive <= target or not c.sweep(it, target):
             break
@@ -170,8 +171,9 @@ class Collapse:
     ``counts``: the input's open, non-manifold and misoriented edges (and a 0).
     """
 
-    def __init__(self, V0, F0, frozen, agg, Q0=None, min_n2=None, copy=True):
+    def __init__(self, V0, F0, frozen, agg, Q0=None, min_n2=None, copy=True, max_err2=0.0):
         n, m = V0.shape[0], F0.shape[0]
+        self.max_err2 = float(max_err2)
         if copy:
             V0, F0 = np.array(V0, dtype=np.float64, order="C"), np.array(F0, dtype=np.int64, order="C")
         self.V = np.ascontiguousarray(V0, dtype=np.float64)  # worked on in place
@@ -217,7 +219,8 @@ class Collapse:
     def sweep(self, it: int, stop_at: int) -> bool:
         """Threshold sweep ``it``, stopping once ``stop_at`` faces are left; False: nothing more to do."""
         self.sweeps = it + 1
-        return bool(_dec_sweep(ctypes.byref(self.state), int(it), self.agg, int(stop_at), *_angles(), self.min_n2))
+        return bool(_dec_sweep(ctypes.byref(self.state), int(it), self.agg, int(stop_at), *_angles(), self.min_n2,
+                               self.max_err2))
 
     def finish(self) -> _Run:
         """The result; the state is let go (a third of the input's size in memory, per face)."""

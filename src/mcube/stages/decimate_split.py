@@ -88,18 +88,19 @@ MIN_FACES = 100_000
 BAND_RINGS = 2
 
 
-def split_run(V0, F0, locked, target, agg, Q0, run_one, defects):
+def split_run(V0, F0, locked, target, agg, Q0, run_one, defects, max_err2=0.0):
     """A :class:`~mcube.stages.collapse._Run` of ``V0``/``F0`` to ``target`` faces, slab by slab.
 
-    ``run_one(V, F, locked, target, agg, Q0, min_n2)`` is the serial run
-    (:func:`mcube.stages.collapse._run`), ``defects(F, n)`` the input's
-    topology counts; ``Q0`` is None or per-vertex quadrics.
+    ``run_one(V, F, locked, target, agg, Q0, min_n2, max_err2)`` is the serial
+    run (:func:`mcube.stages.collapse._run`), ``defects(F, n)`` the input's
+    topology counts; ``Q0`` is None or per-vertex quadrics; ``max_err2``: the
+    quadric error no collapse may exceed (0: none).
     """
     n0, m = V0.shape[0], F0.shape[0]
     min_n2 = min_face_n2(V0)
     lab, centroids = _face_slabs_and_centroids(V0, F0, REGIONS)
     if np.bincount(lab, minlength=REGIONS).min() == 0:  # (centroids all on one side of a cut)
-        return run_one(V0, F0, locked, target, agg, Q0, min_n2)
+        return run_one(V0, F0, locked, target, agg, Q0, min_n2, max_err2)
     vmask = _vertex_slabs(F0, lab, n0)
     seam = _popcount_gt1(vmask)
     ratio = target / m
@@ -111,7 +112,8 @@ def split_run(V0, F0, locked, target, agg, Q0, run_one, defects):
 
     def start(r):
         ids, Vr, Fr, lockr, Qr = _slab_kernel(V0, F0, lab, vmask, r, locked, Qin)
-        return ids, Collapse(Vr, Fr, lockr, agg, Qr if Q0 is not None else None, min_n2, copy=False)
+        return ids, Collapse(Vr, Fr, lockr, agg, Qr if Q0 is not None else None, min_n2, copy=False,
+                             max_err2=max_err2)
 
     slabs = _each(start, list(range(REGIONS)))
     # The slabs sweep in step, with the same thresholds, so every part of
@@ -180,7 +182,7 @@ def split_run(V0, F0, locked, target, agg, Q0, run_one, defects):
             Qb = np.zeros((ids_b.size, 10))
             members = np.flatnonzero(vmap_b >= 0)
             np.add.at(Qb, vmap_b[members], Q0[members])
-        band = run_one(VM[ids_b], loc[FB], lock_b, max(FB.shape[0] - excess, 4), agg, Qb, min_n2)
+        band = run_one(VM[ids_b], loc[FB], lock_b, max(FB.shape[0] - excess, 4), agg, Qb, min_n2, max_err2)
         log.debug("decimation in %d slabs: %d faces, %d seam vertices; band of %d faces -> %d in %d sweeps",
                   REGIONS, FM.shape[0], n_seam, FB.shape[0], band.F.shape[0], band.sweeps)
         sweeps, skipped = sweeps + band.sweeps, skipped + band.skipped
