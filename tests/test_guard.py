@@ -287,3 +287,18 @@ def test_a_repaired_mesh_reports_its_own_deviation(tmp_path, monkeypatch):
     for key, value in (("max_deviation_mm", dmax), ("mean_deviation_mm", dmean)):
         assert rep[key] == on_disk[key] and 0 < rep[key] < 1.5
         assert rep[key] == pytest.approx(value, rel=0.05, abs=1e-3)
+
+
+def test_an_error_bound_is_not_topped_up_past(sphere):
+    """With max_error_mm the bound decides how far decimation goes: the guard's top-ups (which decimate a
+    spliced mesh further toward the face target) must not run past it (they did: the print preset's
+    0.2 mm came out as a plain 80 % reduction)."""
+    from mcube.mesh.deviation import deviation_details
+
+    g = guard.smooth_and_decimate(sphere, smooth_iterations=0, decimation={"reduction": 0.95, "max_error_mm": 0.05})
+    assert g.check.print_ready
+    dec = next(s for s in g.stages if s["name"] == "decimate")
+    assert dec["max_error_mm"] <= 0.05
+    d = deviation_details(g.mesh, sphere)
+    assert d.max_mm <= 0.05 * 1.05  # an independent, denser measurement agrees
+    assert g.mesh.n_faces > 0.05 * sphere.n_faces * 1.5  # stopped by the bound, not the face target

@@ -8,11 +8,15 @@ MAX_LINES = 10
 
 
 def _deviation(r: dict) -> str:
-    """What the deviation figure is, said with it (it is not the decimation's error bound)."""
+    """What the deviation figures are, said with them (the report's is against the marching-cubes
+    surface, smoothing included; an error bound is the decimation's own, against its input)."""
     dev = r.get("max_deviation_mm")
-    if not isinstance(dev, (int, float)):
-        return ""
-    return f", at most {dev:.2f} mm from the marching-cubes surface"
+    out = f", at most {dev:.2f} mm from the marching-cubes surface" if isinstance(dev, (int, float)) else ""
+    bound = (r.get("options") or {}).get("max_error_mm")
+    dec = next((s for s in r.get("stages", []) if s.get("name") == "decimate"), None)
+    if bound and dec is not None and dec.get("max_error_mm") is not None:
+        out += f" (decimation within {dec['max_error_mm']:.3g} mm of the smoothed surface, bound {bound:g} mm)"
+    return out
 
 
 def _mesh_line(r: dict) -> str:

@@ -295,9 +295,11 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
         timer[key] += time.perf_counter() - t0
         return r
 
+    dec_error = None
+
     def run(frozen):
         """Decimate the (partly restored) smoothed surface from scratch and check it in full."""
-        nonlocal dec_warnings, target
+        nonlocal dec_warnings, target, dec_error
         if decimation is None:
             out, vmap = smoothed, None
         else:
@@ -307,6 +309,7 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
             res = timed("decimate", decimate, smoothed, frozen=frozen if frozen.any() else None, verify=False,
                         **first_pass)
             out, vmap, dec_warnings, target = res.mesh, res.vertex_map, list(res.warnings), res.target_faces
+            dec_error = res.max_error_mm
         return out, vmap, timed("check", check_mesh, out, locate=True)
 
     out, vmap, chk = run(level > 0)
@@ -347,7 +350,9 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
             out, vmap, chk = run(level > 0)
             spliced = False
 
-    goal = goal if goal is not None else target
+    bounded = decimation is not None and decimation.get("max_error_mm") is not None
+    # (an error bound decides how far decimation may go: no top-up past it)
+    goal = goal if goal is not None or bounded else target
     if (spliced or first_pass is not decimation) and chk.print_ready and goal is not None \
             and _misses(out.n_faces, goal):
         # The repaired patches are undecimated (or the first pass stopped
@@ -387,7 +392,8 @@ def smooth_and_decimate(mesh: Mesh, *, smooth_iterations: int = 0, pass_band: fl
     if smooth_iterations > 0:
         stages.append(_stage("smooth", timer["smooth"], smoothed, vertices_restored=restored))
     if decimation is not None:
-        stages.append(_stage("decimate", timer["decimate"], out, repair_rounds=rounds))
+        extra = {} if dec_error is None else {"max_error_mm": round(float(dec_error), 6)}
+        stages.append(_stage("decimate", timer["decimate"], out, repair_rounds=rounds, **extra))
     return Guarded(mesh=out, check=chk, stages=stages, warnings=warnings,
                    restored_vertices=restored, rounds=rounds, check_seconds=timer["check"])
 
