@@ -115,14 +115,23 @@ def test_intensity_without_iso_is_a_usage_error(tmp_path):
     assert res.returncode == 2 and "--iso" in res.stderr
 
 
-@pytest.mark.parametrize("args", [("extract", "x.nii", "--bogus"), ("--version",), ("extract",),
+@pytest.mark.parametrize("args", [("extract", "x.nii", "--bogus"), ("--versio",), ("extract",),
                                   ("extract", "x.nii", "--iso", "abc")])
 def test_command_line_mistakes_are_usage_errors(args):
-    """Unknown options, missing arguments and bad values: exit 2 with click's usage message.
-    (Typer 0.2x raises its own copy of click's exceptions; they once came out as exit 70.)"""
+    """Unknown options, missing arguments and bad values: exit 2 and one line, ``mcube: error: ...``,
+    pointing at the command's --help (issue #18.7; Typer 0.2x raises its own copy of click's
+    exceptions: they once came out as exit 70)."""
     res = run(*args)
     assert res.returncode == 2, res.stderr
-    assert "Error:" in res.stderr and "Traceback" not in res.stderr and "internal error" not in res.stderr
+    assert res.stderr.startswith("mcube: error: ") and res.stderr.count("\n") == 1, res.stderr
+    assert "--help`" in res.stderr and "Traceback" not in res.stderr and "internal error" not in res.stderr
+
+
+def test_version():
+    from mcube import __version__
+
+    res = run("--version")
+    assert res.returncode == 0 and res.stdout.strip() == f"mcube {__version__}"
 
 
 def test_debug_shows_traceback(tmp_path):

@@ -127,13 +127,13 @@ def test_sampling_bound_holds_against_dense_reference():
 def test_raw_vs_smoothed_marching_cubes():
     # The pipeline's use: raw MC of a mask vs a smoothed copy; the deviation is
     # sub-voxel and both directions are reported.
-    from mcube.stages.hollow import _taubin
+    from mcube.stages.smooth import taubin
 
     shape = (40, 40, 40)
     aff = P.centered_affine(shape, (0.9, 0.9, 1.1), CENTER + 0.3, P.rotation(10, 20, 30))
     vol = Volume((P.sphere_sdf(P.world_grid(shape, aff), CENTER, 14.0) < 0).astype(np.uint8), aff, kind="mask")
     raw = extract_surface(vol)
-    smooth = raw.copy_with(vertices=_taubin(raw.vertices, raw.faces, iterations=10))
+    smooth = taubin(raw, 10, lamb=0.5, mu=-0.53)
     d = deviation_details(smooth, raw)
     moved = np.linalg.norm(smooth.vertices - raw.vertices, axis=1)
     # Vertices move at most this much, and the deviation can be no larger.

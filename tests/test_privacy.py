@@ -310,7 +310,7 @@ def test_info_without_show_phi(infos, which):
     if form == "json":
         d = json.loads(res.stdout)
         assert "patient" not in d
-        assert d.get("shape") or d.get("non_image_objects"), d  # it did describe the input
+        assert d.get("shape") or d.get("non_image_objects") or d.get("rois"), d  # it did describe the input
     _assert_clean(res)
 
 

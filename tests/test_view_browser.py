@@ -142,6 +142,7 @@ def test_export_button_writes_the_file(phantom_page):
 
 def test_labels_toggle(browser, tmp_path):
     path = write_nifti(label_phantom(), tmp_path / "seg.nii")
+    (tmp_path / "seg.csv").write_text("1,spleen\n3,kidney_left\n5,liver\n")  # the names, beside the map
     from mcube.io.load import load_volume
     from mcube.render import view
 

@@ -29,11 +29,12 @@ def describe(path: str | Path, *, show_phi: bool = False, reference: str | Path 
         from .io.load import dicom_modality
 
         modality = dicom_modality(path)
-        if modality == "RTSTRUCT":
-            out.update(_rtstruct(path, reference))
-            return out
-        if modality == "SEG":
-            out.update(_structures(path, None, "segments"))
+        if modality in ("RTSTRUCT", "SEG"):
+            out.update(_rtstruct(path, reference) if modality == "RTSTRUCT" else _structures(path, None, "segments"))
+            if show_phi:
+                from .io.dicom import file_identifiers
+
+                out["patient"] = file_identifiers(path)
             return out
     if path.is_dir() or is_dicom(path):
         from .io.dicom import describe_series

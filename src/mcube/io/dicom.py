@@ -587,13 +587,15 @@ def describe_series(path: str | os.PathLike, show_phi: bool = False, *, series_u
 
 
 def _identifiers(scan: DicomScan, series_uid: str | None) -> dict:
-    import pydicom
-
     series = scan.get(series_uid) if series_uid else (scan.series[0] if scan.series else None)
     first = series.files[0] if series else (scan.non_image[0].path if scan.non_image else None)
-    if first is None:
-        return {}
-    with quiet_pydicom():
-        ds = pydicom.dcmread(first, force=True, stop_before_pixels=True, specific_tags=_PHI_TAGS)
-    return {k: str(ds.get(k, "")) for k in _PHI_TAGS if k in ds}
+    return {} if first is None else file_identifiers(first)
 
+
+def file_identifiers(path: str | os.PathLike) -> dict:
+    """The patient identifiers one DICOM file holds (``mcube info --show-phi`` only)."""
+    import pydicom
+
+    with quiet_pydicom():
+        ds = pydicom.dcmread(path, force=True, stop_before_pixels=True, specific_tags=_PHI_TAGS)
+    return {k: str(ds.get(k, "")) for k in _PHI_TAGS if k in ds}
