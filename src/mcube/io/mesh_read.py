@@ -6,6 +6,13 @@ from anywhere, so every parsing failure - truncated data, bad numbers,
 malformed XML/JSON, indices out of range - becomes one
 :class:`~mcube.errors.InputFormatError` line naming the file, never a
 traceback.
+
+The readers are mcube's own: trimesh's and meshio's are 1.2-15x slower
+(trimesh's GLB and unmerged STL aside), and none returns the same meshes
+everywhere (STL without shared vertices unless merged, then 3.8x; OBJ split
+at every normal seam; GLB colours quantised and the space dropped); lib3mf
+reads 3MF faster but refuses packages without their OPC parts. Numbers: each format module's
+docstring and ``benchmarks/bench_formats.py``.
 """
 from __future__ import annotations
 

@@ -8,6 +8,15 @@
 ``.glb``  binary glTF 2.0, one named node per body (:mod:`mcube.io.glb`)
 ========  ==============================================================
 
+The writers (and the readers of :mod:`mcube.io.mesh_read`) are mcube's
+own. trimesh, meshio and lib3mf were measured against them on the 848 k-face
+pancreas surface (``benchmarks/bench_formats.py``): trimesh's writers take
+1.7-5x the CPU time (configured, its STL/PLY/OBJ/GLB files read the same;
+its 3MF has no colours), lib3mf's 3MF is not float32-exact, meshio's STL and
+PLY are as fast but cannot record the space (and meshio is no dependency).
+Each format module's docstring has the numbers; a second run on 1.1 M faces
+(iso 200) gave the same verdicts.
+
 Every file goes through :mod:`mcube.io.atomic`: readers never see half a
 mesh. Coordinates are millimetres in the space asked for (``LPS`` by
 default; ``RAS`` negates x and y, a rotation, so the winding and outward

@@ -11,6 +11,17 @@ The reader returns one Mesh per ``o`` object (a single Mesh when there is
 one), each with only the vertices it references; ``g`` groups are kept
 within their object. Polygons are fan-triangulated, negative (relative)
 indices are resolved, texture coordinates are ignored.
+
+Why not a library (``benchmarks/bench_formats.py``, 848 k faces in 8 named
+bodies with normals, CPU seconds, medians of 5 interleaved rounds): writing,
+mcube 1.02 s; trimesh 5 ``export_obj`` 4.96 s (4.8x; fixed decimals, so
+coordinates under 1/64 mm are no longer float32-exact at ``digits=9``, and
+11 % larger); meshio 6.2 s (6.2x). Reading: mcube 2.70 s; trimesh
+(``split_objects=True``, one mesh per body) 3.35 s (1.23x) but not the same
+meshes: it makes a vertex per distinct (position, normal) pair, so a closed
+flat-shaded OBJ (``f 1//1 3//1 2//1`` ...) comes back open - 12 vertices
+for a tetrahedron, where this reader gives 4 and ``mcube check`` a closed
+shell - and its objects are not in file order; meshio 4.9 s (1.8x).
 """
 from __future__ import annotations
 

@@ -10,6 +10,14 @@ The reader handles the common subset: ASCII and binary (either byte order)
 files whose ``vertex`` element has scalar properties and whose ``face``
 element has one list property (``vertex_indices``/``vertex_index``);
 polygons are fan-triangulated and other elements are skipped.
+
+Why not a library (``benchmarks/bench_formats.py``, 848 k faces with
+normals and colours, CPU seconds, medians of 5 interleaved rounds): writing,
+mcube 0.045 s; trimesh 5 ``export_ply`` 0.113 s (2.5x; RGBA colours and a
+fixed ``comment https://github.com/mikedh/trimesh`` line that has to be
+replaced to record the space, otherwise the same in VTK and trimesh); meshio
+0.047 s (1.0x) with its own fixed comment line and no dependency of mcube.
+Reading: mcube 0.023 s; trimesh 0.068 s (3.0x); meshio 0.33 s (14.5x).
 """
 from __future__ import annotations
 

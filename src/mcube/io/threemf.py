@@ -19,6 +19,22 @@ distinct, so triangles that repeat a vertex (zero area) are left out.
 The reader follows the StartPart relationship, scales the model ``unit`` to
 millimetres, resolves components and applies component and build-item
 transforms (3MF's row-vector ``m00 ... m32`` convention).
+
+Why not a library (``benchmarks/bench_formats.py``, 848 k faces in 8 named,
+coloured bodies, CPU seconds, medians of 5 interleaved rounds)
+    Writing: mcube 1.96 s. lib3mf 2.5 1.05 s (0.55x) but its number
+    formatting is not float32 round-trip exact: 8.6 % of the coordinates
+    come back one float32 step or more off (up to 3e-5 mm) at every
+    ``SetDecimalPrecision`` tried (6, 7, 9, 12), after mcube has checked its
+    final float32 positions for coincident vertices and degenerate faces.
+    trimesh 5 3.3 s (1.7x), needs lxml and writes no colours.
+    Reading: mcube 1.85 s. lib3mf 0.92 s (0.5x, through its C entry points
+    and numpy buffers; about 1.15x through the Python binding's lists), exact,
+    names and colours; but it refuses a package without
+    ``[Content_Types].xml`` or ``_rels/.rels`` that this reader reads ("The
+    call parameter to the function was invalid"), and units, components and
+    transforms would still be applied here. trimesh 3.6 s (1.95x), without
+    colours.
 """
 from __future__ import annotations
 
