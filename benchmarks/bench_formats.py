@@ -24,6 +24,11 @@ linear colours), then every reader reads mcube's file:
   mesh per ``o`` body as mcube's reader returns); ``meshio.read``; lib3mf (3MF,
   geometry, names and colours through numpy buffers).
 
+The last column is what mcube's reader finds different in each written file
+from what mcube writes: geometry at float32, body count, names, colours, the
+``SPACE=`` marker (how they read in admesh, VTK and PrusaSlicer is tested in
+tests/test_formats_consumers.py for mcube's files).
+
 Rounds are interleaved (every implementation once per round, in rotating
 order) after one warm-up each; wall and CPU seconds are medians over rounds,
 ratios are medians of per-round ratios to mcube (these 2-core machines are
@@ -82,6 +87,8 @@ def load_bodies(iso: float, n_bodies: int) -> tuple[list[Mesh], str]:
         a[:3, :3] /= 3
         mesh = extract_surface(Volume(np.kron(v.data, np.ones((3, 3, 3), np.int16)), a), 300)
         what = "synthetic CT-like bone, upsampled 3x (shared data absent)"
+    # Positions rounded to float32, as mcube's pipeline leaves them (mcube.pipeline) and every format stores them.
+    mesh = mesh.copy_with(vertices=mesh.vertices.astype(np.float32).astype(np.float64))
     mesh = mesh.copy_with(normals=mesh_normals(mesh))
     _, lab = face_components(mesh.faces, mesh.n_vertices)
     sizes = np.bincount(lab)
@@ -296,6 +303,41 @@ READERS = {
 # --------------------------------------------------------------------------
 # measuring
 # --------------------------------------------------------------------------
+def differences(path: Path, fmt: str, bodies: list[Mesh]) -> str:
+    """What mcube's reader finds different in a written file from what mcube writes ("same" if nothing)."""
+    import zipfile
+
+    got = read_mesh(path)
+    got = got if isinstance(got, list) else [got]
+    out = []
+    if fmt in ("stl", "ply"):  # bodies merged
+        want = [np.concatenate([m.vertices[m.faces] for m in bodies])]
+        have = [np.concatenate([m.vertices[m.faces] for m in got])]
+    else:
+        want, have = [m.vertices[m.faces] for m in bodies], [m.vertices[m.faces] for m in got]
+        if len(got) != len(bodies):
+            out.append(f"{len(got)} bodies of {len(bodies)}")
+        elif [m.name for m in got] != [m.name for m in bodies]:
+            out.append("names")
+        if fmt in ("3mf", "glb") and [m.color for m in got] != [m.color for m in bodies]:
+            out.append("colours")
+    if [w.shape for w in want] == [h.shape for h in have]:
+        w32 = np.concatenate(want).astype(np.float32)
+        h32 = np.concatenate(have).astype(np.float32)
+        off = int(np.count_nonzero(w32 != h32))
+        if off:
+            out.append(f"{off:,} coords ({off / w32.size:.2%}) off float32")
+    elif len(got) == len(bodies):
+        out.append("faces")
+    head = path.read_bytes()[:4096]
+    if fmt == "3mf":
+        with zipfile.ZipFile(path) as zf:
+            head = zf.open("3D/3dmodel.model").read(4096)
+    if b"SPACE=LPS" not in head and b'"space":"LPS"' not in head:
+        out.append("no space")
+    return ", ".join(out) or "same"
+
+
 def _status(key: str) -> int:
     with open("/proc/self/status") as fh:
         for line in fh:
@@ -409,13 +451,14 @@ def main() -> None:
             fn()
             wall[(fmt, op, impl)].append(time.perf_counter() - t0)
             cpu[(fmt, op, impl)].append(time.process_time() - c0)
+    diffs = {(j[0], j[1], j[2]): differences(j[4], j[0], bodies) for j in live if j[1] == "write"}
     peaks = {}
     if not args.no_memory:
         for fmt, op, impl, fn, _ in live:
             peaks[(fmt, op, impl)] = peak_extra_mb(tmp, fmt, op, impl)
 
     hdr = (f"{'format':6} {'op':5} {'implementation':15} {'wall s':>7} {'cpu s':>7} {'wall/mcube':>10} "
-           f"{'cpu/mcube':>9} {'peak +MB':>8} {'file MB':>7}")
+           f"{'cpu/mcube':>9} {'peak +MB':>8} {'file MB':>7}  file read back by mcube")
     print(hdr)
     print("-" * len(hdr))
     for fmt, op, impl, _, path in jobs:
@@ -428,8 +471,9 @@ def main() -> None:
         rc = statistics.median(a / max(b, 1e-9) for a, b in zip(cpu[key], cpu[ref]))
         peak = peaks.get(key)
         size = f"{path.stat().st_size / 2**20:7.1f}" if path is not None and path.exists() else ""
+        peak = "" if peak is None else f"{peak:8.0f}"
         print(f"{fmt:6} {op:5} {impl:15} {statistics.median(wall[key]):7.3f} {statistics.median(cpu[key]):7.3f} "
-              f"{rw:9.2f}x {rc:8.2f}x {'' if peak is None else f'{peak:8.0f}'} {size}")
+              f"{rw:9.2f}x {rc:8.2f}x {peak:>8} {size:>7}  {diffs.get(key, '')}")
     print(f"\nload {os.getloadavg()[0]:.1f} at the end" + (f"; files in {tmp}" if args.keep else ""))
     if not args.keep:
         import shutil
