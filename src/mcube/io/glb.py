@@ -26,13 +26,14 @@ and maps the glTF world back to millimetres in patient space (the space in
 ``extras.mcube`` for mcube files, LPS for others).
 
 Why not a library (``benchmarks/bench_formats.py``, 848 k faces in 8 named,
-coloured bodies with normals, CPU seconds, medians of 5 interleaved rounds)
-    Writing: mcube 0.070 s; trimesh 5 ``export_glb`` 0.25 s (3.6x), even
-    given the same node tree (root node with this matrix, a named child per
-    body) and a ``tree_postprocessor`` for the linear colours and
-    ``asset.extras`` - its file then reads the same in trimesh, VTK's
-    vtkGLTFReader and here; only slower.
-    Reading: mcube 0.14 s; ``trimesh.load`` 0.05 s (0.4x) but not the same
+coloured bodies with normals, CPU seconds, median of 5 interleaved rounds,
+CPU-ratio range over four runs)
+    Writing: mcube 0.070 s; trimesh 5 ``export_glb`` 0.27 s (3.9x;
+    3.6-4.0x), even given the same node tree (root node with this matrix, a
+    named child per body) and a ``tree_postprocessor`` for the linear colours
+    and ``asset.extras`` - its file then reads the same in trimesh, VTK's
+    vtkGLTFReader and here; it is only slower.
+    Reading: mcube 0.24 s; ``trimesh.load`` 0.06 s (0.27x) but not the same
     result: it keeps glTF's linear colour factor as bytes (sRGB (20, 5, 60)
     becomes (2, 0, 12): the colour is lost) and drops ``asset.extras``, so
     the JSON would be parsed here anyway for the colours and the space.

@@ -11,11 +11,13 @@
 The writers (and the readers of :mod:`mcube.io.mesh_read`) are mcube's
 own. trimesh, meshio and lib3mf were measured against them on the 848 k-face
 pancreas surface (``benchmarks/bench_formats.py``): trimesh's writers take
-1.7-5x the CPU time (configured, its STL/PLY/OBJ/GLB files read the same;
+1.7-4.8x the CPU time (configured, its STL/PLY/OBJ/GLB files read the same;
 its 3MF has no colours), lib3mf's 3MF is not float32-exact, meshio's STL and
 PLY are as fast but cannot record the space (and meshio is no dependency).
-Each format module's docstring has the numbers; a second run on 1.1 M faces
-(iso 200) gave the same verdicts.
+Each format module's docstring has the numbers. Judged by CPU time: on the
+shared 2-core machines wall-time ratios moved by up to 2x between runs (PLY:
+trimesh 1.1-2.0x wall, 1.86-2.5x CPU); ranges are over four runs, three on
+848 k faces and one on 1.1 M (iso 200), all with the same verdicts.
 
 Every file goes through :mod:`mcube.io.atomic`: readers never see half a
 mesh. Coordinates are millimetres in the space asked for (``LPS`` by

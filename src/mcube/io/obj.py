@@ -13,15 +13,17 @@ within their object. Polygons are fan-triangulated, negative (relative)
 indices are resolved, texture coordinates are ignored.
 
 Why not a library (``benchmarks/bench_formats.py``, 848 k faces in 8 named
-bodies with normals, CPU seconds, medians of 5 interleaved rounds): writing,
-mcube 1.02 s; trimesh 5 ``export_obj`` 4.96 s (4.8x; fixed decimals, so
-coordinates under 1/64 mm are no longer float32-exact at ``digits=9``, and
-11 % larger); meshio 6.2 s (6.2x). Reading: mcube 2.70 s; trimesh
-(``split_objects=True``, one mesh per body) 3.35 s (1.23x) but not the same
-meshes: it makes a vertex per distinct (position, normal) pair, so a closed
-flat-shaded OBJ (``f 1//1 3//1 2//1`` ...) comes back open - 12 vertices
-for a tetrahedron, where this reader gives 4 and ``mcube check`` a closed
-shell - and its objects are not in file order; meshio 4.9 s (1.8x).
+bodies with normals, CPU seconds, median of 5 interleaved rounds, CPU-ratio
+range over four runs): writing, mcube 1.13 s, +77 MB; trimesh 5
+``export_obj`` 4.95 s, +472 MB (4.3x; 4.2-4.8x), fixed decimals, so at
+``digits=9`` coordinates under 1/64 mm are no longer float32-exact (27 on
+this mesh), 9 % larger; meshio 6.6 s (5.9x), one body. Reading: mcube
+2.52 s; trimesh with ``split_objects=True`` (one mesh per body) 2.89 s
+(1.17x; 1.17-1.23x) but not the same meshes: it makes a vertex per distinct
+(position, normal) pair, so a closed flat-shaded OBJ (``f 1//1 3//1 2//1``
+...) comes back open - 12 vertices for a tetrahedron, where this reader
+gives 4 and ``mcube check`` a closed shell - and its objects are not in file
+order; meshio 5.0 s (2.0x).
 """
 from __future__ import annotations
 

@@ -12,12 +12,13 @@ element has one list property (``vertex_indices``/``vertex_index``);
 polygons are fan-triangulated and other elements are skipped.
 
 Why not a library (``benchmarks/bench_formats.py``, 848 k faces with
-normals and colours, CPU seconds, medians of 5 interleaved rounds): writing,
-mcube 0.045 s; trimesh 5 ``export_ply`` 0.113 s (2.5x; RGBA colours and a
-fixed ``comment https://github.com/mikedh/trimesh`` line that has to be
-replaced to record the space, otherwise the same in VTK and trimesh); meshio
-0.047 s (1.0x) with its own fixed comment line and no dependency of mcube.
-Reading: mcube 0.023 s; trimesh 0.068 s (3.0x); meshio 0.33 s (14.5x).
+normals and colours, CPU seconds, median of 5 interleaved rounds, CPU-ratio
+range over four runs): writing, mcube 0.058 s; trimesh 5 ``export_ply``
+0.102 s (1.86x; 1.86-2.5x, wall 1.1-2.0x), RGBA colours and a fixed
+``comment https://github.com/mikedh/trimesh`` line to replace for the space,
+otherwise the same in VTK and trimesh; meshio 0.056 s (0.94x) with its own
+fixed comment line (no space) and no dependency of mcube. Reading: mcube
+0.024 s; trimesh 0.069 s (3.0x); meshio 0.34 s (15x).
 """
 from __future__ import annotations
 

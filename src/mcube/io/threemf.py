@@ -21,20 +21,21 @@ millimetres, resolves components and applies component and build-item
 transforms (3MF's row-vector ``m00 ... m32`` convention).
 
 Why not a library (``benchmarks/bench_formats.py``, 848 k faces in 8 named,
-coloured bodies, CPU seconds, medians of 5 interleaved rounds)
-    Writing: mcube 1.96 s. lib3mf 2.5 1.05 s (0.55x) but its number
-    formatting is not float32 round-trip exact: 8.6 % of the coordinates
-    come back one float32 step or more off (up to 3e-5 mm) at every
-    ``SetDecimalPrecision`` tried (6, 7, 9, 12), after mcube has checked its
-    final float32 positions for coincident vertices and degenerate faces.
-    trimesh 5 3.3 s (1.7x), needs lxml and writes no colours.
-    Reading: mcube 1.85 s. lib3mf 0.92 s (0.5x, through its C entry points
-    and numpy buffers; about 1.15x through the Python binding's lists), exact,
-    names and colours; but it refuses a package without
-    ``[Content_Types].xml`` or ``_rels/.rels`` that this reader reads ("The
-    call parameter to the function was invalid"), and units, components and
-    transforms would still be applied here. trimesh 3.6 s (1.95x), without
-    colours.
+coloured bodies, CPU seconds, median of 5 interleaved rounds, CPU-ratio
+range over four runs)
+    Writing: mcube 2.05 s. lib3mf 2.5 1.08 s (0.54x; 0.54-0.60x), but its
+    number formatting is not float32 round-trip exact: 657,179 coordinates
+    (8.6 %) come back one float32 step or more off (up to 3e-5 mm), at every
+    ``SetDecimalPrecision`` tried (6, 7, 9, 12) - after mcube has checked
+    its final float32 positions for coincident vertices and degenerate
+    faces. trimesh 5 3.6 s (1.8x; 1.7-1.8x), needs lxml, writes no colours.
+    Reading: mcube 1.60 s, +515 MB. lib3mf 1.00 s, +73 MB (0.64x;
+    0.51-0.64x, through its C entry points and numpy buffers; about 1.15x
+    through the binding's Python lists), exact, names and colours; but it
+    refuses packages without ``[Content_Types].xml`` or ``_rels/.rels``,
+    which this reader reads ("The call parameter to the function was
+    invalid"), and leaves units, components and transforms to the caller.
+    trimesh 3.3 s, +1.3 GB (1.9x), no colours.
 """
 from __future__ import annotations
 
