@@ -1,4 +1,4 @@
-"""Issue #6 in one run: mcube against the tools users would pick instead.
+"""mcube against the tools users would pick instead, in one run (issues #6, #16, #18).
 
     python benchmarks/bench_all.py [--quick] [--rounds 3]
 
@@ -15,9 +15,11 @@ skipped with a note when not installed):
 4. whole command: ``mcube extract ../shared/data/ct-pancreas/series --iso 300``
    (defaults: smoothing, decimation, full print-readiness check, deviation)
    vs dicom2stl with its defaults and shrinking off (FIELD-NOTES), wall time
-   and peak RSS; peak RSS of ``mcube extract`` on the 512x512x300 volume
-   against its size plus the interpreter's baseline (the same command on a
-   tiny volume);
+   and peak RSS; the same with ``--preset print`` (strict, error-bounded
+   decimation) against the default; the README's quick start in a fresh
+   process (nothing is compiled at run time: the first run is any run);
+   peak RSS of ``mcube extract`` on the 512x512x300 volume against its size
+   plus the interpreter's baseline (the same command on a tiny volume);
 5. scaling: the whole command on the field at 128^3, 256^3, 512^3.
 
 Timings on shared machines drift: tools are interleaved round by round and
@@ -102,11 +104,18 @@ def save_nifti(data: np.ndarray, path: Path, spacing=(0.8, 0.8, 1.0)) -> None:
 # --------------------------------------------------------------------------
 
 
-def section_startup() -> None:
+def section_startup(tmp: Path) -> None:
     walls = [run_child(MCUBE + ["--help"])[0] for _ in range(5)]
     t = statistics.median(walls)
     print(f"\n## 1. start-up\nmcube --help: {t:.3f} s (median of 5)")
     target("start-up `mcube --help`", f"{t:.2f} s", "< 0.5 s", t < 0.5)
+    # The README's quick start, in fresh processes: the compiled kernels come with the
+    # install, so the first run after it is like every other.
+    sample = Path(__file__).resolve().parents[1] / "sample_data" / "ct_phantom.nii.gz"
+    cmd = MCUBE + ["-q", "extract", str(sample), "--iso", "300", "--overwrite", "-o", str(tmp / "quick") + "/"]
+    runs = [run_child(cmd)[0] for _ in range(3)]
+    print(f"README quick start: {runs[0]:.2f} s first, {statistics.median(runs[1:]):.2f} s after")
+    target("README quick start, first run", f"{runs[0]:.2f} s", "<= 20 s", runs[0] <= 20)
 
 
 # --------------------------------------------------------------------------
@@ -244,12 +253,14 @@ def section_whole(tmp: Path, repeat: int) -> None:
     print(hdr + "\n" + "-" * len(hdr))
     if PANCREAS.is_dir():
         tools = {"mcube extract": MCUBE + ["-q", "extract", str(PANCREAS), "--iso", "300", "--overwrite",
-                                           "-o", str(tmp / "mcube.stl")]}
+                                           "-o", str(tmp / "mcube.stl")],
+                 "mcube --preset print": MCUBE + ["-q", "extract", str(PANCREAS), "--iso", "300", "--preset", "print",
+                                                  "--overwrite", "-o", str(tmp / "print.stl")]}
         if d2s:
             tools["dicom2stl"] = [d2s, "-i", "300", "--disable", "shrink", "-o", str(tmp / "d2s.stl"), str(PANCREAS)]
         else:
             print("note: dicom2stl is not installed (pip install dicom2stl): skipped")
-        run_child(tools["mcube extract"])  # warm disk and numba caches
+        run_child(tools["mcube extract"])  # warm the disk cache
         walls = {k: [] for k in tools}
         peaks = {k: 0.0 for k in tools}
         for i in range(repeat):
@@ -266,6 +277,11 @@ def section_whole(tmp: Path, repeat: int) -> None:
             faces = read_mesh(out).n_faces if out.exists() else 0
             print(f"{'ct-pancreas (134 slices)':26s} {name:22s} {statistics.median(walls[name]):7.2f} "
                   f"{peaks[name]:8.0f} {faces:9,d}  {mesh_state(out) if out.exists() else 'no output'}")
+        ratio_print = statistics.median(a / b for a, b in zip(walls["mcube --preset print"], walls["mcube extract"]))
+        print(f"--preset print / default wall time: {ratio_print:.2f} (median of {repeat} interleaved pairs)")
+        target("--preset print vs the default command", f"{ratio_print:.2f}x", "<= 3x", ratio_print <= 3.0)
+        target("whole command on ct-pancreas", f"{statistics.median(walls['mcube extract']):.2f} s",
+               "<= 2.7 s (2.3 + 0.4)", statistics.median(walls["mcube extract"]) <= 2.7)
         if "dicom2stl" in walls:
             ratios = [a / b for a, b in zip(walls["mcube extract"], walls["dicom2stl"])]
             ratio = statistics.median(ratios)
@@ -365,7 +381,7 @@ def main() -> None:
           f"{platform.machine()}, load average {os.getloadavg()[0]:.1f}, {time.strftime('%Y-%m-%d %H:%M')}")
     with tempfile.TemporaryDirectory(prefix="mcube-bench-") as d:
         tmp = Path(d)
-        section_startup()
+        section_startup(tmp)
         section_extract(tmp, args.rounds, args.quick)
         section_stages(args.rounds)
         section_whole(tmp, args.rounds)

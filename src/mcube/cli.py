@@ -120,7 +120,7 @@ Decimate = Annotated[Optional[float], typer.Option(
     "--decimate", help="Fraction of faces removed, 0-1 (0 = off). Default 0.5.")]
 TargetFaces = Annotated[Optional[int], typer.Option("--target-faces", help="Decimate to about this many faces instead.")]
 MaxError = Annotated[Optional[float], typer.Option(
-    "--max-error", help="Largest decimation whose two-sided deviation from its input stays within MM. Default off.")]
+    "--max-error", help="Keep the decimated surface within MM of its input (two-sided; decimation stops at features and is undone locally where it would exceed). Default off.")]
 Raw = Annotated[Optional[bool], typer.Option("--raw", help="Plain marching cubes: no cleanup, smoothing or decimation.")]
 FillHoles = Annotated[Optional[bool], typer.Option("--fill-holes", help="Fill internal cavities before extraction.")]
 Hollow = Annotated[Optional[float], typer.Option("--hollow", help="Hollow to this wall thickness (mm). Default off.")]
