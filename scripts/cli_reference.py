@@ -55,10 +55,10 @@ def split_default(help_text: str, param) -> tuple[str, str]:
 
 def rewrite(text: str) -> str:
     for name, table in _command_tables().items():
-        pattern = re.compile(rf"(<!-- options:{name} -->\n).*?(\n<!-- /options:{name} -->)", re.S)
+        pattern = re.compile(rf"(<!-- options:{name} -->\n)(?:.*?\n)?(<!-- /options:{name} -->)", re.S)
         if not pattern.search(text):
             raise SystemExit(f"README.md has no <!-- options:{name} --> block")
-        text = pattern.sub(lambda m: m.group(1) + table + m.group(2), text)
+        text = pattern.sub(lambda m: m.group(1) + table + "\n" + m.group(2), text)
     return text
 
 

@@ -135,6 +135,13 @@ Normals = Annotated[Optional[str], typer.Option(
     "--normals", help="mesh|gradient|none: vertex normals of PLY/OBJ/GLB outputs. Default mesh.")]
 Engine = Annotated[Optional[str], typer.Option(
     "--engine", help="fast|skimage: mcube's marching cubes or scikit-image's Lewiner. Default fast.")]
+Series = Annotated[Optional[str], typer.Option(
+    "--series", help="DICOM SeriesInstanceUID when a folder holds several (see `mcube info`). "
+    "Default: the one with most slices.")]
+Spacing = Annotated[Optional[str], typer.Option("--spacing", help=".npy input: voxel spacing in mm, e.g. 1,1,2.5.")]
+Origin = Annotated[Optional[str], typer.Option(
+    "--origin", help=".npy input: LPS position of voxel 0 in mm. Default: 0,0,0.")]
+Reference = Annotated[Optional[Path], typer.Option("--reference", help="RTSTRUCT: the image series it was drawn on.")]
 Format = Annotated[str, typer.Option("--format", help="Mesh format when -o is a folder: stl|ply|obj|3mf|glb.")]
 Overwrite = Annotated[bool, typer.Option("--overwrite", help="Replace existing outputs.")]
 
@@ -169,11 +176,7 @@ def extract(
         "--output", "-o", help="Mesh file (.stl .ply .obj .3mf .glb) or folder (ends with /). Default: the current folder.")] = None,
     iso: Iso = None, inside: Inside = None, label: Label = None, labels: Labels = None, label_table: LabelTable = None,
     kind: Kind = None, preset: Preset = None, config: Config = None, frame: Frame = None,
-    series: Annotated[Optional[str], typer.Option(
-        "--series", help="DICOM SeriesInstanceUID when a folder holds several. Default: the one with most slices.")] = None,
-    spacing: Annotated[Optional[str], typer.Option("--spacing", help=".npy input: voxel spacing in mm, e.g. 1,1,2.5.")] = None,
-    origin: Annotated[Optional[str], typer.Option("--origin", help=".npy input: LPS position of voxel 0 in mm.")] = None,
-    reference: Annotated[Optional[Path], typer.Option("--reference", help="RTSTRUCT: the image series it was drawn on.")] = None,
+    series: Series = None, spacing: Spacing = None, origin: Origin = None, reference: Reference = None,
     keep_largest: KeepLargest = None, min_volume: MinVolume = None, smooth: Smooth = None, pass_band: PassBand = None,
     decimate: Decimate = None, target_faces: TargetFaces = None, max_error: MaxError = None, raw: Raw = None,
     fill_holes: FillHoles = None, hollow: Hollow = None, mask_smooth: MaskSmooth = None, space: Space = None,
@@ -362,9 +365,9 @@ def contours(
     reference: Path = typer.Option(..., "--reference", help="The CT (DICOM folder) the structures belong to."),
     output: Path = typer.Option(..., "--output", "-o", help="RTSTRUCT file to write (.dcm)."),
     name: Optional[List[str]] = typer.Option(None, "--name",
-                                             help="ROI name (repeat per structure; default from the file)."),
-    label: Optional[str] = typer.Option(None, "--labels", help="Label maps: all | 1,5,7 | names (default all)."),
-    series: Optional[str] = typer.Option(None, "--series", help="SeriesInstanceUID in the reference folder."),
+                                             help="ROI name, repeated once per structure. Default: the structure's own name, else the file's."),
+    label: Optional[str] = typer.Option(None, "--labels", help="Label maps: all | 1,5,7 | names. Default: all."),
+    series: Optional[str] = typer.Option(None, "--series", help="SeriesInstanceUID in the reference folder. Default: the one with most slices."),
     label_text: str = typer.Option("mcube", "--structure-set-label", help="StructureSetLabel (max 16 characters)."),
     holes: str = typer.Option("keyhole", "--holes",
                               help="keyhole: one contour per region, holes joined by a zero-width channel "
@@ -394,20 +397,22 @@ def contours(
 # `mcube view` (issue 19). Payloads in mcube.render.view, the server in mcube.serve.
 @app.command()
 def view(
-    input: Path = typer.Argument(..., help="Anything `mcube extract` takes: DICOM folder, NIfTI/NRRD/MHA, label map, SEG, RTSTRUCT."),
-    preset: Optional[str] = typer.Option(None, "--preset", help="Starting preset (bone, skin, soft_tissue; see `mcube presets`)."),
-    iso: Optional[float] = typer.Option(None, "--iso", help="Starting isovalue (HU for CT). Default: the preset's, bone for CT."),
-    port: int = typer.Option(0, "--port", help="Port to listen on (0: any free port)."),
-    host: str = typer.Option("127.0.0.1", "--host", help="Address to listen on; anything but loopback gets a warning."),
-    no_browser: bool = typer.Option(False, "--no-browser", help="Do not open a browser; just print the URL."),
-    export_dir: Path = typer.Option(Path("."), "--export-dir", help="Folder the Export button writes into."),
-    series: Optional[str] = typer.Option(None, "--series", help="DICOM SeriesInstanceUID to use (see `mcube info`)."),
-    reference: Optional[Path] = typer.Option(None, "--reference", help="RTSTRUCT: the referenced CT folder."),
-    frame: Optional[int] = typer.Option(None, "--frame", help="4-D images: the frame to show."),
-    kind: Optional[str] = typer.Option(None, "--kind", help="Override value kind: intensity|labels|mask|probability|distance."),
-    label_table: Optional[Path] = typer.Option(None, "--label-table", help="Label names/colours file."),
-    spacing: Optional[str] = typer.Option(None, "--spacing", help=".npy input: voxel spacing in mm."),
-    origin: Optional[str] = typer.Option(None, "--origin", help=".npy input: LPS origin of voxel 0 in mm."),
+    input: Annotated[Path, typer.Argument(
+        help="Anything `mcube extract` takes: DICOM folder, NIfTI/NRRD/MHA, label map, SEG, RTSTRUCT.")],
+    preset: Annotated[Optional[str], typer.Option(
+        "--preset", help="Starting preset (bone, skin, soft_tissue; see `mcube presets`). "
+        "Default: bone for CT, Otsu's threshold for other scans, 0.5 for masks.")] = None,
+    iso: Annotated[Optional[float], typer.Option(
+        "--iso", help="Starting isovalue in data units (HU for CT); wins over --preset. Default: the preset's.")] = None,
+    port: Annotated[int, typer.Option("--port", help="Port to listen on (0: any free port).")] = 0,
+    host: Annotated[str, typer.Option("--host", help="Address to listen on; anything but loopback gets a warning.")
+                    ] = "127.0.0.1",
+    no_browser: Annotated[bool, typer.Option("--no-browser", help="Do not open a browser; just print the URL.")] = False,
+    export_dir: Annotated[Path, typer.Option("--export-dir", help="Folder the Export button writes into.")] = Path("."),
+    series: Series = None, reference: Reference = None,
+    frame: Annotated[Optional[int], typer.Option("--frame", help="4-D images: the frame to show. Default: required for 4-D.")
+                     ] = None,
+    kind: Kind = None, label_table: LabelTable = None, spacing: Spacing = None, origin: Origin = None,
 ) -> None:
     """Interactive 3-D view in the browser: drag the iso, toggle labels, export what you see."""
     from .errors import OutputError
@@ -425,8 +430,7 @@ def view(
 
     loaded = load_volume(input, frame=frame, spacing=load_options["spacing"], origin=load_options["origin"],
                          series_uid=series, kind=kind, reference=load_options["reference"])
-    model = prepare(loaded, input, preset=preset, iso=iso, load_options=load_options,
-                    label_table=str(label_table) if label_table else None)
+    model = prepare(loaded, input, preset=preset, iso=iso, load_options=load_options, label_table=label_table)
     from .serve import serve
 
     raise typer.Exit(serve(model, host=host, port=port, export_dir=export_dir, open_browser=not no_browser))
