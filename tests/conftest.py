@@ -18,7 +18,14 @@ def shared_path(*parts: str) -> Path:
 
 
 @pytest.fixture
-def shared():
+def shared(request):
+    """``shared("folder", "file")``: a path under ../shared/data, the test skipped when it is absent.
+
+    A test that uses it must say so (``@pytest.mark.shared``), so that
+    ``-m "not shared"`` leaves out every test needing the real data.
+    """
+    if request.node.get_closest_marker("shared") is None:
+        pytest.fail(f"{request.node.name} uses ../shared/data: mark it @pytest.mark.shared")
     return shared_path
 
 

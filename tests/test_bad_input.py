@@ -212,6 +212,7 @@ def _(src, out):
     return ["extract", src, "--iso", "300", "-o", out / "x.stl"], {}
 
 
+@pytest.mark.slow
 @uses("missing", "empty_folder", "text_only")
 def test_nothing_to_read(ran):
     assert_one_line_error(ran["missing"], 3, "no_such_scan does not exist")
@@ -751,6 +752,7 @@ def big_sphere(tmp_path_factory) -> Path:
     return write_nifti(d / "sdf.nii", sdf.astype(np.float32))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 def test_signal_while_writing_leaves_nothing(big_sphere, tmp_path, sig):
     out = tmp_path / "out"

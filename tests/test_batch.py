@@ -215,6 +215,7 @@ def test_dry_run_lists_cases_and_writes_nothing(tree, tmp_path):
 
 
 # -------------------------------------------------------------- end to end ---
+@pytest.mark.slow
 def test_batch_meshes_every_good_case_and_isolates_the_corrupt_one(batch_run, tree):
     out, res, seconds = batch_run
     assert res.returncode == 10, res.stderr  # PartialFailure
@@ -287,6 +288,7 @@ def _comparable_manifest(out: Path) -> dict:
     return doc
 
 
+@pytest.mark.slow
 def test_dask_local_cluster_gives_the_same_manifest(batch_run, tree, tmp_path):
     root, _ = tree
     out, _, _ = batch_run
@@ -296,6 +298,7 @@ def test_dask_local_cluster_gives_the_same_manifest(batch_run, tree, tmp_path):
     assert _comparable_manifest(tmp_path / "dask") == _comparable_manifest(out)
 
 
+@pytest.mark.slow
 def test_dask_scheduler_address(tree, tmp_path):
     """`--scheduler tcp://...` from the CLI, against a cluster this test runs."""
     from distributed import LocalCluster
@@ -324,6 +327,7 @@ def fake_case(task):
     return row
 
 
+@pytest.mark.slow
 def test_dead_worker_is_one_failed_row_and_the_rest_complete(tmp_path):
     names = ["a", "b", "crash", "c", "d", "e", "f", "g", "h", "i"]
     tasks = [{"case": c, "rel_input": c, "case_dir": str(tmp_path / c)} for c in names]
@@ -367,6 +371,7 @@ def test_mesh_file_ok_checks_stl_size_and_faces(tmp_path):
 
 
 # ------------------------------------------------------ errors and exit codes ---
+@pytest.mark.slow
 def test_exit_codes_for_batches_that_cannot_run(tmp_path, batch_run, tree):
     (tmp_path / "empty").mkdir()
     res = run_cli("batch", tmp_path / "empty", "-o", tmp_path / "o")
@@ -391,6 +396,7 @@ def _reports(out: Path) -> dict[str, int]:
     return {p.parent.relative_to(out).as_posix(): p.stat().st_mtime_ns for p in out.glob("*/ct/ct.json")}
 
 
+@pytest.mark.slow
 def test_resume_after_sigkill_redoes_only_what_is_missing(tmp_path):
     root, out = tmp_path / "cases", tmp_path / "out"
     _small_tree(root)
@@ -428,6 +434,7 @@ def test_resume_after_sigkill_redoes_only_what_is_missing(tmp_path):
     assert not list(out.rglob(".mcube-tmp-*"))
 
 
+@pytest.mark.slow
 def test_sigterm_stops_the_batch_marks_interrupted_and_cleans_up(tmp_path):
     root, out = tmp_path / "cases", tmp_path / "out"
     _small_tree(root, 8)

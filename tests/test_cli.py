@@ -62,6 +62,7 @@ def test_left_marker_stays_left(tmp_path):
     assert np.allclose(hi - lo, 10, atol=2.5)
 
 
+@pytest.mark.slow
 def test_ras_output_negates_x_and_y(tmp_path):
     a = run("extract", SAMPLE / "mask_ellipsoid.nii.gz", "--preset", "mask", "--raw", "-o", tmp_path / "a.stl")
     b = run("extract", SAMPLE / "mask_ellipsoid.nii.gz", "--preset", "mask", "--raw", "--space", "ras",
@@ -99,6 +100,7 @@ def test_iso_outside_range(tmp_path):
     assert not list(tmp_path.iterdir())
 
 
+@pytest.mark.slow
 def test_existing_output_refused_without_overwrite(tmp_path):
     out = tmp_path / "x.stl"
     out.write_bytes(b"keep me")
@@ -193,6 +195,7 @@ def test_extract_of_a_plain_ct_series_imports_neither_pydicom_nor_scipy_linalg(t
     assert res.stdout.strip().splitlines()[-1] == "[]"
 
 
+@pytest.mark.slow
 def test_entry_point_ends_like_a_normal_exit(tmp_path):
     """The console entry point exits through SystemExit and the interpreter's
     own shutdown: another thread's work is finished and atexit handlers run,

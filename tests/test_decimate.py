@@ -156,6 +156,7 @@ def test_cluster_quadrics_carry_the_original_surface_into_a_second_pass():
         dec.decimate(m, reduction=0.5, quadrics=np.zeros((3, 10)))
 
 
+@pytest.mark.slow
 def test_decimate_max_error_is_respected():
     m = sdf_mesh(lambda x: torus_sdf(x, (0, 0, 0), 12.0, 4.5), (40, 40, 14), (0.8, 0.8, 0.9), (0, 0, 0))
     tol = 0.25

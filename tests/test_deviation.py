@@ -209,6 +209,7 @@ def test_result_does_not_depend_on_vertex_or_face_order():
     assert 0.3 < d1.max_mm < 1.5
 
 
+@pytest.mark.slow
 @pytest.mark.shared
 def test_grid_equals_bvh_on_real_ct():
     """ct-pancreas bone (848 k faces): the grid search returns the BVH's distances bit for bit."""

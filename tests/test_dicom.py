@@ -505,6 +505,7 @@ def test_real_ct_pancreas():
     assert elapsed < 10  # ~0.4 s here; a 10x regression would mean a real problem
 
 
+@pytest.mark.slow
 @needs_shared
 @pytest.mark.shared
 def test_real_jpeg2000_matches_simpleitk():
@@ -606,6 +607,7 @@ def test_lean_header_reader_declines_what_it_does_not_handle(tmp_path):
     np.testing.assert_array_equal(load_dicom(multi).data, data)
 
 
+@pytest.mark.shared
 @needs_shared
 def test_lean_header_reader_agrees_on_real_files():
     files = sorted((SHARED / "ct-pancreas" / "series").glob("*.dcm"))[:20]

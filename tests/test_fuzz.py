@@ -593,6 +593,7 @@ def _assert_no_failures(seed_labels, seeds, tmp_path, examples):
         assert counts["_paths"] >= 2, (label, counts)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("label", VOLUME_SEEDS)
 def test_fuzz_volume_readers(seeds, tmp_path, label):
     _assert_no_failures([label], seeds, tmp_path, EXAMPLES)

@@ -145,6 +145,7 @@ window.addEventListener('load', function () {
 </script></body>"""
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not CHROMIUM.exists(), reason="headless Chromium not installed (apt-get install chromium)")
 def test_report_in_headless_chromium(batch_out, tmp_path):
     out, rows = batch_out

@@ -117,6 +117,7 @@ def test_totalsegmentator_ids_exact():
         builtin_table("nonesuch")
 
 
+@pytest.mark.shared
 @requires_totalseg
 def test_totalsegmentator_table_matches_published_statistics():
     """Every class volume TotalSegmentator published equals our id's voxel count x 27 mm3."""

@@ -300,6 +300,7 @@ def test_nifti_broken_files(tmp_path):
         load_volume(junk)
 
 
+@pytest.mark.slow
 def test_nifti_gz_streams_into_the_volume_exactly(tmp_path):
     """.nii.gz is inflated straight into the array: same voxels as nibabel,
     multi-member streams (pigz/bgzip) followed, the peak no bigger than the volume."""

@@ -22,6 +22,8 @@ CASES = {
 }
 
 
+@pytest.mark.shared
+@pytest.mark.slow
 @pytest.mark.parametrize("preset", ["default", "print"])
 @pytest.mark.parametrize("case", list(CASES))
 def test_real_meshes_pass_check_and_admesh(case, preset, tmp_path):

@@ -279,6 +279,7 @@ def infos(phi) -> dict:
     return run_all(commands)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", ["ct", "file", "rt"])
 def test_info_show_phi_prints_every_marker(infos, which):
     """Positive control: the identifiers are there and mcube can show them when asked."""
@@ -331,6 +332,7 @@ def extracted(phi, tmp_path_factory) -> dict:
     return {"out": out, "runs": run_all(commands)}
 
 
+@pytest.mark.slow
 def test_extract_outputs_and_output_streams(extracted):
     out = extracted["out"]
     for name, res in extracted["runs"].items():
@@ -359,6 +361,7 @@ def test_check_on_the_written_meshes(extracted):
     _assert_clean(res)
 
 
+@pytest.mark.slow
 def test_batch_outputs_manifest_and_log(phi, tmp_path):
     out, dry = tmp_path / "batch", tmp_path / "dry"
     runs = run_all({"batch": ["batch", phi["cases"], "-o", out, "--iso", "300", "--workers", "1"],
@@ -373,6 +376,7 @@ def test_batch_outputs_manifest_and_log(phi, tmp_path):
     _assert_clean(runs["dry"], *([dry] if dry.exists() else []))
 
 
+@pytest.mark.slow
 def test_error_paths(phi, tmp_path):
     """Errors name files, positions and UIDs - never who the scan belongs to."""
     out = tmp_path / "out"
@@ -452,6 +456,7 @@ def _view_session(args: list, export_dir: Path, calls: list[tuple[str, str, byte
     return answers, url + "\n" + out, err
 
 
+@pytest.mark.slow
 def test_view_page_api_logs_and_exports(phi, tmp_path):
     """Every byte `mcube view` serves, prints or writes, for the marked CT, SEG and RTSTRUCT."""
     ct_calls = [("GET", p, None) for p in (

@@ -22,6 +22,7 @@ def _manifold(mesh):
     return es.closed and es.edge_manifold and es.oriented and nonmanifold_vertices(mesh.faces, mesh.n_vertices) == 0
 
 
+@pytest.mark.shared
 def test_ibsi_digital_phantom_mesh_volume_and_area():
     """IBSI 1 reference: mesh volume 556 ± 4 mm³, area 388 ± 3 mm² (MC at 0.5, no smoothing)."""
     vol = load_volume(shared_path("ibsi-digital-phantom", "nifti", "mask", "mask.nii.gz"))
@@ -31,6 +32,7 @@ def test_ibsi_digital_phantom_mesh_volume_and_area():
     assert m["watertight"] and m["manifold"]
 
 
+@pytest.mark.shared
 def test_ibsi_phantom_dicom_seg_matches_nifti_up_to_its_spacing():
     """The IBSI DICOM SEG encodes the same 5x4x4 mask with 1 mm pixels (the NIfTI has 2 mm):
     the same voxel pattern, so exactly 1/8 of the volume and 1/4 of the area."""
@@ -46,6 +48,7 @@ def test_ibsi_phantom_dicom_seg_matches_nifti_up_to_its_spacing():
 PYRADIOMICS_CASES = ["brain1", "brain2", "breast1", "lung1", "lung2"]
 
 
+@pytest.mark.shared
 @pytest.mark.parametrize("case", PYRADIOMICS_CASES)
 def test_pyradiomics_shape_baseline(case):
     """pyradiomics' published MeshVolume / SurfaceArea / VoxelVolume per case.
@@ -76,6 +79,8 @@ def pancreas_default(tmp_path_factory):
     return out, rep, raw
 
 
+@pytest.mark.shared
+@pytest.mark.slow
 def test_pancreas_bone_raw_is_watertight_and_report_matches_mesh(pancreas_default):
     out, _, raw = pancreas_default
     assert raw["watertight"] and raw["manifold"]
@@ -87,6 +92,7 @@ def test_pancreas_bone_raw_is_watertight_and_report_matches_mesh(pancreas_defaul
     assert surface_area(mesh.vertices, mesh.faces) == pytest.approx(raw["surface_area_mm2"], rel=1e-5)
 
 
+@pytest.mark.shared
 def test_pancreas_bone_defaults_stay_closed_and_keep_volume(pancreas_default):
     out, rep, raw = pancreas_default
     assert rep["watertight"] and rep["manifold"] and rep["print_ready"], rep["problems"]
@@ -110,6 +116,8 @@ def test_pancreas_bone_defaults_stay_closed_and_keep_volume(pancreas_default):
     assert np.all(hi - lo > 100)
 
 
+@pytest.mark.shared
+@pytest.mark.slow
 def test_pancreas_bone_aggressive_decimation_stays_near_target_and_surface(pancreas_default, tmp_path):
     """At 90 % thin bone crosses itself; the guard repairs, then decimates the
     repaired patches further with the first pass's quadrics: print-ready within
@@ -124,6 +132,7 @@ def test_pancreas_bone_aggressive_decimation_stays_near_target_and_surface(pancr
     assert rep["volume_mm3"] == pytest.approx(raw["volume_mm3"], rel=0.03)
 
 
+@pytest.mark.shared
 def test_totalsegmentator_jpeg2000_geometry():
     vol = load_volume(shared_path("totalsegmentator", "example_ct_dicom"))
     assert vol.shape == (512, 512, 20)

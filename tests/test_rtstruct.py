@@ -325,6 +325,7 @@ def test_rtutils_mock_data(tmp_path):
         assert "\n" not in str(info.value)
 
 
+@pytest.mark.slow
 @requires_shared
 @pytest.mark.shared
 def test_dicompyler_structure_set_needs_its_ct():

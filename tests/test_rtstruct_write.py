@@ -465,6 +465,7 @@ def test_reader_cancels_an_edge_walked_both_ways():
         assert np.array_equal(_fill([spike], 23), plain)
 
 
+@pytest.mark.slow
 def test_keyholes_fill_like_separate_contours():
     """Random outlines with holes and islands in holes: every reader's fill of the keyholed
     polygons is the XOR of the separate contours; channels cross nothing."""
@@ -555,6 +556,7 @@ def test_hole_shapes_keyhole_and_separate_read_by_mcube(hole_rts):
         assert np.array_equal(kh[name], sep[name])
 
 
+@pytest.mark.slow
 @needs_plastimatch
 def test_hole_shapes_agree_across_readers(hole_rts, tmp_path):
     """Keyholes: mcube, plastimatch and an even-odd reader within 0.5 % on every ROI; separate
@@ -708,6 +710,7 @@ def test_ct_pancreas_hole_conventions_across_readers(shared, tmp_path, capsys):
         print("\nper-ROI volumes (mL) by reader:", report)
 
 
+@pytest.mark.slow
 @pytest.mark.shared
 @pytest.mark.skipif(shutil.which("dciodvfy") is None, reason="dicom3tools' dciodvfy not installed")
 def test_dciodvfy_on_the_pancreas_structure_set(shared, tmp_path):
