@@ -1,0 +1,1425 @@
+/* Multi-label surface nets: every selected label's closed surface from one
+ * sweep over a label map, adjacent labels sharing their boundary exactly.
+ *
+ * Terms (index space: voxel centres at integer coordinates):
+ *  - a *cell* is a 2x2x2 block of voxels; cell (j0, j1, j2) has its lowest
+ *    voxel at (j0-1, j1-1, j2-1) (cells run over the volume padded by one
+ *    voxel of label 0 on every side, so every surface is closed);
+ *  - a cell's 8 voxels are its *octants* o = d0 + 2 d1 + 4 d2;
+ *  - its 12 *faces* f = 4a + sb + 2sc are the voxel edges inside the block
+ *    (axis a, the other two axes b < c at sides sb, sc); a face separating
+ *    two labels becomes one quad of the mesh, whose four corners are the
+ *    four cells around that voxel edge;
+ *  - its 6 *half-axes* h = 2 axis + side are the mesh edges from the cell to
+ *    its face neighbours; the four voxels around a half-axis form a
+ *    *square*, and the faces between them are the quads meeting there.
+ *
+ * Topology. Around each half-axis the quads of one label pair up: two faces
+ * per label, except on a square whose diagonal holds one label twice and the
+ * other diagonal either the same other label (a checkerboard: the higher
+ * label id connects) or two different labels (the repeated label connects).
+ * Each pairing is a *group* (a vertex of the cell's link graph); a connected
+ * set of groups is one vertex *copy*. A cell is manifold for every label when
+ * no copy touches two separate pieces of one label (`f1`). Where one does, or
+ * where a two-group square would give two sheets the same end vertices on
+ * both sides (`two_same`), the cell is made *fat*: its vertex is replaced by
+ * one vertex per group (on the way to the neighbour), a small closed
+ * polyhedron whose inside belongs to one label Z and whose faces ("caps") are
+ * the interfaces of every other piece with Z. That construction is manifold
+ * for every label in every configuration where each non-Z piece meets the
+ * cell in a disk (always, for cells that need it: checked exhaustively over
+ * all 2x2x2 configurations of up to five labels, tests/test_surface_nets.py).
+ *
+ * Geometry. Vertices start at cell centres (the cuberille: volumes exact),
+ * copies nudged toward their own faces, then lambda|mu smoothing constrained
+ * per label (a vertex on one interface averages all its neighbours, a
+ * junction vertex only its neighbours along the junction curve, a vertex
+ * where junction curves meet stays) and to its cell's box. Quads are split
+ * along their shorter diagonal; the same triangles serve both labels (one
+ * outward-wound, the other reversed).
+ *
+ * Threads: the passes take ranges (cell layers, vertices, quads) and are run
+ * on disjoint ranges by mcube.native.parallel; results do not depend on the
+ * split.
+ */
+#include "mcube_native.h"
+
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+
+typedef uint16_t u16;
+
+/* ---- cell-local tables ------------------------------------------------- */
+static const u8 FACE_O0[12] = {0, 2, 4, 6, 0, 1, 4, 5, 0, 1, 2, 3};
+static const u8 FACE_O1[12] = {1, 3, 5, 7, 2, 3, 6, 7, 4, 5, 6, 7};
+static const u8 FACE_HB[12] = {2, 3, 2, 3, 0, 1, 0, 1, 0, 1, 0, 1};
+/* (the other half-axis of face f is 2c + sc) */
+static const u8 SQ_OCT[6][4] = {{0, 2, 6, 4}, {1, 3, 7, 5}, {0, 1, 5, 4}, {2, 3, 7, 6}, {0, 1, 3, 2}, {4, 5, 7, 6}};
+static const u8 SQ_FACE[6][4] = {{4, 10, 6, 8}, {5, 11, 7, 9}, {0, 9, 2, 8}, {1, 11, 3, 10}, {0, 5, 1, 4}, {2, 7, 3, 6}};
+/* Corner faces of the quad owned by a cell, per axis, in the stored cyclic
+ * order (normal +e_a, outward for the label of the lower voxel). */
+static const u8 QUAD_FACE[3][4] = {{0, 1, 3, 2}, {4, 6, 7, 5}, {8, 9, 11, 10}};
+/* Corner cell offsets (d0, d1, d2) of those quads, subtracted from the owner. */
+static const u8 QUAD_OFF[3][4][3] = {{{0, 0, 0}, {0, 1, 0}, {0, 1, 1}, {0, 0, 1}},
+                                     {{0, 0, 0}, {0, 0, 1}, {1, 0, 1}, {1, 0, 0}},
+                                     {{0, 0, 0}, {1, 0, 0}, {1, 1, 0}, {0, 1, 0}}};
+
+#define NONE 255
+
+/* Which side of face f (0: its FACE_HB half-axis, 1: FACE_HC) leads to the
+ * next corner of its quad in the stored order. */
+static inline int next_side(int f)
+{
+    int a = f >> 2, sb = f & 1, sc = (f >> 1) & 1;
+    int nb = (sb == sc) ? 0 : 1;
+    return a == 1 ? 1 - nb : nb;
+}
+
+/* ---- the configuration of one cell --------------------------------------- */
+typedef struct {
+    u16 crossed;     /* bit f: face f separates two labels */
+    u8 nface, ngroup, ncomp, f1, two_same;
+    u8 gof[12][2];   /* group of face f at its FACE_HB / FACE_HC half-axis */
+    u8 gh[12];       /* half-axis of each group */
+    u8 gsep[12];     /* octant wrapped by a group of a two-group half-axis, else NONE */
+    u8 gface[12][4]; /* faces of each group */
+    u8 gn[12];
+    u8 comp[12];     /* copy of each group, numbered in face order */
+    u8 piece[8];     /* piece (root octant) of each octant */
+    /* fat cells: the label Z filling a small cube about the cell's centre;
+     * the cube's extra vertices (the groups first, then a face centre for
+     * each half-axis without group, the 12 edge midpoints, the 8 corners);
+     * the quarters of its faces that border octants not labelled Z, each a
+     * cyclic vertex list outward for its octant's label */
+    u8 zoct, nextra, nquarter;
+    u8 fc[6];
+    u8 qlen[24], qoct[24], qv[24][5];
+} cfg_t;
+
+static inline int uf_find(u8 *p, int x)
+{
+    while (p[x] != x) {
+        p[x] = p[p[x]];
+        x = p[x];
+    }
+    return x;
+}
+
+static inline void uf_unite(u8 *p, int a, int b)
+{
+    a = uf_find(p, a);
+    b = uf_find(p, b);
+    if (a != b)
+        p[a] = (u8)b;
+}
+
+static void add_group(cfg_t *c, int h, int fa, int fb, int sep, int fcount, const u8 *fl)
+{
+    int g = c->ngroup++;
+    c->gh[g] = (u8)h;
+    c->gsep[g] = (u8)sep;
+    c->gn[g] = (u8)fcount;
+    for (int i = 0; i < fcount; i++) {
+        int f = fcount == 2 && fl == NULL ? (i == 0 ? fa : fb) : fl[i];
+        c->gface[g][i] = (u8)f;
+        c->gof[f][FACE_HB[f] == h ? 0 : 1] = (u8)g;
+    }
+}
+
+/* Groups, copies, pieces and the f1 test of the cell with octant labels L. */
+static void cell_config(const u16 *L, cfg_t *c)
+{
+    u8 po[8], pg[12];
+    c->crossed = 0;
+    c->nface = 0;
+    c->ngroup = 0;
+    c->two_same = 0;
+    c->f1 = 0;
+    c->nquarter = 0;
+    memset(c->gof, NONE, sizeof c->gof);
+    for (int o = 0; o < 8; o++)
+        po[o] = (u8)o;
+    for (int f = 0; f < 12; f++) {
+        if (L[FACE_O0[f]] != L[FACE_O1[f]]) {
+            c->crossed |= (u16)(1u << f);
+            c->nface++;
+        } else {
+            uf_unite(po, FACE_O0[f], FACE_O1[f]);
+        }
+    }
+    u8 hfirst[6];
+    for (int h = 0; h < 6; h++) {
+        const u8 *q = SQ_OCT[h], *g = SQ_FACE[h];
+        u16 l0 = L[q[0]], l1 = L[q[1]], l2 = L[q[2]], l3 = L[q[3]];
+        int mode = 0; /* 1: q0q2 connect (groups around q1, q3); 2: q1q3 connect */
+        if (l0 == l2 && l1 == l3 && l0 != l1)
+            mode = l0 > l1 ? 1 : 2;
+        else if (l0 == l2 && l1 != l0 && l3 != l0 && l1 != l3)
+            mode = 1;
+        else if (l1 == l3 && l0 != l1 && l2 != l1 && l0 != l2)
+            mode = 2;
+        hfirst[h] = c->ngroup;
+        if (mode == 1) {
+            add_group(c, h, g[0], g[1], q[1], 2, NULL);
+            add_group(c, h, g[2], g[3], q[3], 2, NULL);
+            uf_unite(po, q[0], q[2]);
+        } else if (mode == 2) {
+            add_group(c, h, g[3], g[0], q[0], 2, NULL);
+            add_group(c, h, g[1], g[2], q[2], 2, NULL);
+            uf_unite(po, q[1], q[3]);
+        } else {
+            u8 fl[4];
+            int n = 0;
+            for (int i = 0; i < 4; i++)
+                if (L[q[i]] != L[q[(i + 1) & 3]])
+                    fl[n++] = g[i];
+            if (n)
+                add_group(c, h, 0, 0, NONE, n, fl);
+        }
+    }
+    for (int o = 0; o < 8; o++)
+        c->piece[o] = (u8)uf_find(po, o);
+    for (int g = 0; g < c->ngroup; g++)
+        pg[g] = (u8)g;
+    for (int f = 0; f < 12; f++)
+        if (c->crossed >> f & 1)
+            uf_unite(pg, c->gof[f][0], c->gof[f][1]);
+    /* number the copies in face order */
+    u8 num[12];
+    memset(num, NONE, sizeof num);
+    c->ncomp = 0;
+    for (int f = 0; f < 12; f++) {
+        if (!(c->crossed >> f & 1))
+            continue;
+        int r = uf_find(pg, c->gof[f][0]);
+        if (num[r] == NONE)
+            num[r] = c->ncomp++;
+    }
+    for (int g = 0; g < c->ngroup; g++)
+        c->comp[g] = num[uf_find(pg, g)];
+    for (int h = 0; h < 6; h++) {
+        int g0 = hfirst[h];
+        if ((h < 5 ? hfirst[h + 1] : c->ngroup) - g0 == 2 && c->comp[g0] == c->comp[g0 + 1])
+            c->two_same |= (u8)(1u << h);
+    }
+    /* f1: a copy touching two pieces of one label */
+    u8 lslot[8], rep[12][8];
+    for (int o = 0; o < 8; o++) {
+        int s = o;
+        for (int p = 0; p < o; p++)
+            if (L[p] == L[o]) {
+                s = p;
+                break;
+            }
+        lslot[o] = (u8)s;
+    }
+    memset(rep, NONE, sizeof rep);
+    for (int f = 0; f < 12 && !c->f1; f++) {
+        if (!(c->crossed >> f & 1))
+            continue;
+        int k = c->comp[c->gof[f][0]];
+        int os[2] = {FACE_O0[f], FACE_O1[f]};
+        for (int i = 0; i < 2; i++) {
+            int s = lslot[os[i]], p = c->piece[os[i]];
+            if (rep[k][s] == NONE)
+                rep[k][s] = (u8)p;
+            else if (rep[k][s] != p)
+                c->f1 = 1;
+        }
+    }
+}
+
+/* Offset (in units of the cube's half-size, index space) of extra vertex x of a fat cell. */
+static void extra_offset(const cfg_t *c, int x, double *off)
+{
+    int nfc = 0;
+    for (int h = 0; h < 6; h++)
+        nfc += c->fc[h] != NONE;
+    int be = c->ngroup + nfc, bc = be + 12;
+    off[0] = off[1] = off[2] = 0;
+    if (x < c->ngroup) {
+        int h = c->gh[x], a = h >> 1;
+        off[a] = 2 * (h & 1) - 1;
+        if (c->gsep[x] != NONE)
+            for (int d = 0; d < 3; d++)
+                if (d != a)
+                    off[d] = 0.4 * (2 * ((c->gsep[x] >> d) & 1) - 1);
+    } else if (x < be) {
+        for (int h = 0; h < 6; h++)
+            if (c->fc[h] == x)
+                off[h >> 1] = 2 * (h & 1) - 1;
+    } else if (x < bc) {
+        int f = x - be, a = f >> 2, b = a == 0 ? 1 : 0, cc = a == 2 ? 1 : 2;
+        off[b] = 2 * (f & 1) - 1;
+        off[cc] = 2 * ((f >> 1) & 1) - 1;
+    } else {
+        int o = x - bc;
+        for (int d = 0; d < 3; d++)
+            off[d] = 2 * ((o >> d) & 1) - 1;
+    }
+}
+
+/* The fat construction of a cell: a small cube about its centre is given to
+ * Z (the label of most of its octants, then the highest id); every other
+ * octant gets, on each of the cube's three faces it borders, a quarter of
+ * that face as its interface with Z, and every quad of the cell loses the
+ * corner inside the cube. This is the surface of a partition (the octants
+ * minus the cube, plus the cube), so every label is manifold there whatever
+ * the configuration; the checkerboard squares keep their two groups apart on
+ * the cube face (two face-centre vertices, the connecting octants' quarters
+ * joining them). */
+static void cell_fat(const u16 *L, cfg_t *c)
+{
+    int zo = 0, zn = 0;
+    for (int o = 0; o < 8; o++) {
+        int n = 0;
+        for (int p = 0; p < 8; p++)
+            n += L[p] == L[o];
+        if (n > zn || (n == zn && L[o] > L[zo])) {
+            zo = o;
+            zn = n;
+        }
+    }
+    c->zoct = (u8)zo;
+    int k = c->ngroup;
+    for (int h = 0; h < 6; h++) {
+        int has = 0;
+        for (int g = 0; g < c->ngroup; g++)
+            has |= c->gh[g] == h;
+        c->fc[h] = has ? NONE : (u8)k++;
+    }
+    int be = k, bc = k + 12;
+    c->nextra = (u8)(k + 20);
+    c->nquarter = 0;
+    for (int o = 0; o < 8; o++) {
+        if (L[o] == L[zo])
+            continue;
+        for (int a = 0; a < 3; a++) {
+            int sd = (o >> a) & 1, h = 2 * a + sd, i = 0;
+            while (SQ_OCT[h][i] != o)
+                i++;
+            int gp = SQ_FACE[h][(i + 3) & 3], gn = SQ_FACE[h][i];
+            int vp = c->gof[gp][FACE_HB[gp] == h ? 0 : 1], vn = c->gof[gn][FACE_HB[gn] == h ? 0 : 1];
+            if (vp == NONE || vn == NONE) {
+                /* an uncrossed face: the half-axis has at most one group, whose vertex is its face centre */
+                int hv = c->fc[h];
+                for (int g = 0; g < c->ngroup; g++)
+                    if (c->gh[g] == h)
+                        hv = g;
+                if (vp == NONE)
+                    vp = hv;
+                if (vn == NONE)
+                    vn = hv;
+            }
+            int q = c->nquarter++, n = 0;
+            c->qoct[q] = (u8)o;
+            c->qv[q][n++] = (u8)vp;
+            if (vn != vp)
+                c->qv[q][n++] = (u8)vn;
+            c->qv[q][n++] = (u8)(be + gn);
+            c->qv[q][n++] = (u8)(bc + o);
+            c->qv[q][n++] = (u8)(be + gp);
+            c->qlen[q] = (u8)n;
+            /* outward for the octant's label: toward the cube's centre */
+            double nrm[3] = {0, 0, 0}, P[5][3];
+            for (int j = 0; j < n; j++)
+                extra_offset(c, c->qv[q][j], P[j]);
+            for (int j = 0; j < n; j++) {
+                const double *u = P[j], *w = P[(j + 1) % n];
+                nrm[0] += (u[1] - w[1]) * (u[2] + w[2]);
+                nrm[1] += (u[2] - w[2]) * (u[0] + w[0]);
+                nrm[2] += (u[0] - w[0]) * (u[1] + w[1]);
+            }
+            if (nrm[a] * (2 * sd - 1) > 0)
+                for (int x = 0, y = n - 1; x < y; x++, y--) {
+                    u8 t = c->qv[q][x];
+                    c->qv[q][x] = c->qv[q][y];
+                    c->qv[q][y] = t;
+                }
+        }
+    }
+}
+
+/* ---- volume access ------------------------------------------------------- */
+enum { DT_U8 = 0, DT_I8, DT_U16, DT_I16, DT_U32, DT_I32, DT_I64 };
+
+typedef struct {
+    const void *data;
+    int dtype;
+    i64 n0, n1, n2;
+    const u16 *lut;
+    i64 lut_min, lut_size;
+} vol_t;
+
+static inline u16 lut_of(const vol_t *v, i64 x)
+{
+    i64 k = x - v->lut_min;
+    return (k >= 0 && k < v->lut_size) ? v->lut[k] : 0;
+}
+
+static u16 fetch_one(const vol_t *v, i64 i0, i64 i1, i64 i2)
+{
+    if (i0 < 0 || i1 < 0 || i2 < 0 || i0 >= v->n0 || i1 >= v->n1 || i2 >= v->n2)
+        return 0;
+    i64 off = (i0 * v->n1 + i1) * v->n2 + i2;
+    switch (v->dtype) {
+    case DT_U8: return lut_of(v, ((const uint8_t *)v->data)[off]);
+    case DT_I8: return lut_of(v, ((const int8_t *)v->data)[off]);
+    case DT_U16: return lut_of(v, ((const uint16_t *)v->data)[off]);
+    case DT_I16: return lut_of(v, ((const int16_t *)v->data)[off]);
+    case DT_U32: return lut_of(v, (i64)((const uint32_t *)v->data)[off]);
+    case DT_I32: return lut_of(v, ((const int32_t *)v->data)[off]);
+    default: return lut_of(v, ((const int64_t *)v->data)[off]);
+    }
+}
+
+/* Octant labels of cell (j0, j1, j2). */
+static void cell_labels(const vol_t *v, i64 j0, i64 j1, i64 j2, u16 *L)
+{
+    for (int o = 0; o < 8; o++)
+        L[o] = fetch_one(v, j0 - 1 + (o & 1), j1 - 1 + ((o >> 1) & 1), j2 - 1 + ((o >> 2) & 1));
+}
+
+static inline size_t elem_size(int dt)
+{
+    return dt <= DT_I8 ? 1 : (dt <= DT_I16 ? 2 : (dt <= DT_I32 ? 4 : 8));
+}
+
+/* Voxel row (i0, i1) of the raw map, or the zero row outside the volume. */
+static inline const void *raw_row(const vol_t *v, i64 i0, i64 i1, const void *zero)
+{
+    if (i0 < 0 || i1 < 0 || i0 >= v->n0 || i1 >= v->n1)
+        return zero;
+    return (const char *)v->data + (size_t)((i0 * v->n1 + i1) * v->n2) * elem_size(v->dtype);
+}
+
+static inline i64 raw_at(const void *p, int dt, i64 k)
+{
+    switch (dt) {
+    case DT_U8: return ((const uint8_t *)p)[k];
+    case DT_I8: return ((const int8_t *)p)[k];
+    case DT_U16: return ((const uint16_t *)p)[k];
+    case DT_I16: return ((const int16_t *)p)[k];
+    case DT_U32: return (i64)((const uint32_t *)p)[k];
+    case DT_I32: return ((const int32_t *)p)[k];
+    default: return ((const int64_t *)p)[k];
+    }
+}
+
+/* Candidate cells of one cell row from its four voxel rows A = (j0-1, j1-1),
+ * B = (j0-1, j1), C = (j0, j1-1), D = (j0, j1): cand[j2] (j2 in [0, n]) is
+ * zero where the cell's eight raw values are equal (so is its dense label;
+ * the cells at both ends, beside the padding, are always candidates).
+ * Two vectorisable loops over raw values: most cells of a label map are
+ * uniform and never get further. vk: n bytes of scratch. */
+#define CAND(T)                                                                                                        \
+    static void cand_##T(const T *A, const T *B, const T *C, const T *D, i64 n, u8 *vk, u8 *cand)                     \
+    {                                                                                                                  \
+        for (i64 k = 0; k < n; k++)                                                                                    \
+            vk[k] = (u8)((B[k] != A[k]) | (C[k] != A[k]) | (D[k] != A[k]));                                            \
+        for (i64 j = 1; j < n; j++)                                                                                    \
+            cand[j] = (u8)(vk[j - 1] | vk[j] | (A[j - 1] != A[j]));                                                    \
+        cand[0] = cand[n] = 1;                                                                                         \
+    }
+CAND(uint8_t)
+CAND(int8_t)
+CAND(uint16_t)
+CAND(int16_t)
+CAND(uint32_t)
+CAND(int32_t)
+CAND(int64_t)
+#undef CAND
+
+static void row_candidates(const vol_t *v, const void *const *r, u8 *vk, u8 *cand)
+{
+    i64 n = v->n2;
+    switch (v->dtype) {
+    case DT_U8: cand_uint8_t(r[0], r[1], r[2], r[3], n, vk, cand); break;
+    case DT_I8: cand_int8_t(r[0], r[1], r[2], r[3], n, vk, cand); break;
+    case DT_U16: cand_uint16_t(r[0], r[1], r[2], r[3], n, vk, cand); break;
+    case DT_I16: cand_int16_t(r[0], r[1], r[2], r[3], n, vk, cand); break;
+    case DT_U32: cand_uint32_t(r[0], r[1], r[2], r[3], n, vk, cand); break;
+    case DT_I32: cand_int32_t(r[0], r[1], r[2], r[3], n, vk, cand); break;
+    default: cand_int64_t(r[0], r[1], r[2], r[3], n, vk, cand); break;
+    }
+}
+
+/* The four voxel rows of cell row (j0, j1). */
+static inline void cell_rows(const vol_t *v, i64 j0, i64 j1, const void *zero, const void **r)
+{
+    r[0] = raw_row(v, j0 - 1, j1 - 1, zero);
+    r[1] = raw_row(v, j0 - 1, j1, zero);
+    r[2] = raw_row(v, j0, j1 - 1, zero);
+    r[3] = raw_row(v, j0, j1, zero);
+}
+
+/* Dense octant labels of cell j2 of the row with voxel rows r. */
+static inline void cell_dense(const vol_t *v, const void *const *r, i64 j2, u16 *L)
+{
+    static const u8 ROW_OF[4] = {0, 2, 1, 3}; /* octant (d0, d1) -> row A, C, B, D */
+    for (int d2 = 0; d2 < 2; d2++) {
+        i64 k = j2 - 1 + d2;
+        for (int q = 0; q < 4; q++)
+            L[q + 4 * d2] = (k < 0 || k >= v->n2) ? 0 : lut_of(v, raw_at(r[ROW_OF[q]], v->dtype, k));
+    }
+}
+
+/* Next j >= j0 with cand[j] != 0 (j1 if none below j1): eight bytes at a time over zero runs. */
+static inline i64 next_nonzero(const u8 *cand, i64 j0, i64 j1)
+{
+    i64 j = j0;
+    while (j + 8 <= j1) {
+        uint64_t w;
+        memcpy(&w, cand + j, 8);
+        if (w)
+            break;
+        j += 8;
+    }
+    while (j < j1 && !cand[j])
+        j++;
+    return j;
+}
+
+/* ---- the cell decision (shared by every pass) ---------------------------- */
+
+/* Compact form of the 2-label configurations, indexed by the octant mask of
+ * the higher label. */
+typedef struct {
+    u16 crossed;
+    u8 ncomp, two_same, complex_;
+} tab2_t;
+
+static void build_tab2(tab2_t *t)
+{
+    cfg_t c;
+    u16 L[8];
+    for (int m = 0; m < 256; m++) {
+        for (int o = 0; o < 8; o++)
+            L[o] = (u16)((m >> o) & 1);
+        cell_config(L, &c);
+        t[m].crossed = c.crossed;
+        t[m].ncomp = c.ncomp;
+        t[m].two_same = c.two_same;
+        t[m].complex_ = (u8)(c.ncomp > 1 || c.f1);
+    }
+}
+
+/* Would the square between cell u and its +axis neighbour w give two
+ * sheets the same end vertices on both sides? (cu: u's configuration.) */
+static int f2_square(const vol_t *v, i64 u0, i64 u1, i64 u2, int axis, const cfg_t *cu)
+{
+    if (cu->f1 || !(cu->two_same >> (2 * axis + 1) & 1))
+        return 0;
+    cfg_t cw;
+    u16 L[8];
+    cell_labels(v, u0 + (axis == 0), u1 + (axis == 1), u2 + (axis == 2), L);
+    cell_config(L, &cw);
+    return !cw.f1 && (cw.two_same >> (2 * axis) & 1);
+}
+
+/* Full decision for a cell from its labels: its configuration, and whether
+ * it is fat (f1, or the lower cell of an f2 square). */
+static int cell_decide(const vol_t *v, i64 j0, i64 j1, i64 j2, const u16 *L, cfg_t *c)
+{
+    cell_config(L, c);
+    int fat = c->f1;
+    for (int axis = 0; axis < 3 && !fat; axis++)
+        fat = f2_square(v, j0, j1, j2, axis, c);
+    if (fat)
+        cell_fat(L, c);
+    return fat;
+}
+
+static inline int popcount16(unsigned x)
+{
+    int n = 0;
+    while (x) {
+        x &= x - 1;
+        n++;
+    }
+    return n;
+}
+
+static void vol_init(vol_t *v, const void *data, i64 dtype, i64 n0, i64 n1, i64 n2, const u16 *lut, i64 lut_min,
+                     i64 lut_size)
+{
+    v->data = data;
+    v->dtype = (int)dtype;
+    v->n0 = n0;
+    v->n1 = n1;
+    v->n2 = n2;
+    v->lut = lut;
+    v->lut_min = lut_min;
+    v->lut_size = lut_size;
+}
+
+/* ---- pass A: classify ------------------------------------------------------ */
+
+/* Per cell of layers [j0a, j0b): the number of smoothing vertices (low 4 bits;
+ * bit 4: needs its configuration recomputed, bit 5: fat) into cellbyte (which
+ * arrives zeroed: uniform cells are not written); per
+ * cell row (j0, j1) the vertices and the quads it owns; per layer j0:
+ * stats[5 j0 ..] = fat cells, their extra vertices, their extra triangles,
+ * the length of their quarter lists, split (multi-copy) cells. Returns 0, or
+ * -1 when out of memory. */
+MC_EXPORT i64 sn_classify(const void *data, i64 dtype, i64 n0, i64 n1, i64 n2, const u16 *lut, i64 lut_min,
+                          i64 lut_size, i64 j0a, i64 j0b, u8 *cellbyte, i64 *row_nv, i64 *row_nq, i64 *stats)
+{
+    vol_t v;
+    vol_init(&v, data, dtype, n0, n1, n2, lut, lut_min, lut_size);
+    i64 N1 = n1 + 1, N2 = n2 + 1;
+    tab2_t tab[256];
+    build_tab2(tab);
+    u8 *scratch = (u8 *)calloc((size_t)(2 * (n2 + 1) + 8 * n2 + 8), 1);
+    if (!scratch)
+        return -1;
+    u8 *vk = scratch, *cand = scratch + (n2 + 1);
+    const void *zero = scratch + 2 * (n2 + 1);
+    for (i64 j0 = j0a; j0 < j0b; j0++) {
+        i64 *st = stats + 5 * j0;
+        st[0] = st[1] = st[2] = st[3] = st[4] = 0;
+        for (i64 j1 = 0; j1 < N1; j1++) {
+            const void *r[4];
+            cell_rows(&v, j0, j1, zero, r);
+            i64 nv = 0, nq = 0;
+            if (r[0] == zero && r[1] == zero && r[2] == zero && r[3] == zero) {
+                row_nv[j0 * N1 + j1] = row_nq[j0 * N1 + j1] = 0;
+                continue;
+            }
+            row_candidates(&v, r, vk, cand);
+            u8 *cb = cellbyte + (j0 * N1 + j1) * N2;
+            for (i64 j2 = next_nonzero(cand, 0, N2); j2 < N2; j2 = next_nonzero(cand, j2 + 1, N2)) {
+                u16 L[8];
+                cell_dense(&v, r, j2, L);
+                u16 lo = L[0], hi = L[0];
+                for (int o = 1; o < 8; o++) {
+                    if (L[o] < lo)
+                        lo = L[o];
+                    if (L[o] > hi)
+                        hi = L[o];
+                }
+                if (lo == hi)
+                    continue;
+                int two = 1, mask = 0;
+                for (int o = 0; o < 8; o++) {
+                    if (L[o] == hi)
+                        mask |= 1 << o;
+                    else if (L[o] != lo)
+                        two = 0;
+                }
+                int fat = 0, ncomp;
+                u16 crossed;
+                cfg_t c;
+                if (two && !tab[mask].two_same) {
+                    ncomp = tab[mask].ncomp;
+                    crossed = tab[mask].crossed;
+                } else {
+                    fat = cell_decide(&v, j0, j1, j2, L, &c);
+                    ncomp = c.ncomp;
+                    crossed = c.crossed;
+                }
+                int nvs = fat ? 1 : ncomp;
+                cb[j2] = (u8)(nvs | ((ncomp > 1 || fat) ? 16 : 0) | (fat ? 32 : 0));
+                nv += nvs;
+                nq += (crossed & 1) + ((crossed >> 4) & 1) + ((crossed >> 8) & 1);
+                st[4] += !fat && ncomp > 1;
+                if (fat) {
+                    int ql = 0, qt = 0;
+                    for (int k = 0; k < c.nquarter; k++) {
+                        ql += 2 + c.qlen[k];
+                        qt += c.qlen[k] - 2;
+                    }
+                    st[0] += 1;
+                    st[1] += c.nextra;
+                    st[2] += 2 * c.nface + qt;
+                    st[3] += 1 + ql;
+                }
+            }
+            row_nv[j0 * N1 + j1] = nv;
+            row_nq[j0 * N1 + j1] = nq;
+        }
+    }
+    free(scratch);
+    return 0;
+}
+
+/* ---- pass B: emit vertices, quads and the fat cells' records ------------- */
+
+/* Vertex id of the first smoothing vertex of cell (j0, j1, j2) (a row scan: fat cells only). */
+static i64 cell_vbase(const u8 *cellbyte, const i64 *row_vbase, i64 N1, i64 N2, i64 j0, i64 j1, i64 j2)
+{
+    const u8 *cb = cellbyte + (j0 * N1 + j1) * N2;
+    i64 id = row_vbase[j0 * N1 + j1];
+    for (i64 k = 0; k < j2; k++)
+        id += cb[k] & 15;
+    return id;
+}
+
+/* Copies of a split cell start this far (a fraction of the way to the mean
+ * crossing point of their faces) from the cell's centre: enough to keep
+ * distinct vertices apart (and the sheets from touching), small enough that
+ * the unsmoothed surface keeps the voxel volume (0.25 lost up to 6 % on thin,
+ * ragged atlas parcels; 0.02 loses under 0.1 %). */
+#define NUDGE 0.02
+
+/* Small per-thread cache of recomputed cell configurations. */
+#define CACHE 16
+typedef struct {
+    i64 key[CACHE];
+    cfg_t cfg[CACHE];
+    int next;
+} cache_t;
+
+static const cfg_t *cached_cfg(cache_t *cc, const vol_t *v, i64 N1, i64 N2, i64 j0, i64 j1, i64 j2)
+{
+    i64 key = (j0 * N1 + j1) * N2 + j2;
+    for (int i = 0; i < CACHE; i++)
+        if (cc->key[i] == key)
+            return &cc->cfg[i];
+    int i = cc->next;
+    cc->next = (cc->next + 1) % CACHE;
+    u16 L[8];
+    cell_labels(v, j0, j1, j2, L);
+    cell_decide(v, j0, j1, j2, L, &cc->cfg[i]);
+    cc->key[i] = key;
+    return &cc->cfg[i];
+}
+
+/* Smoothing vertex of cell (j0, j1, j2) carrying face f, given the cell's first vertex id. */
+static i64 face_vertex(cache_t *cc, const vol_t *v, const u8 *cellbyte, i64 N1, i64 N2, i64 j0, i64 j1, i64 j2,
+                       i64 base, int f)
+{
+    u8 b = cellbyte[(j0 * N1 + j1) * N2 + j2];
+    if (!(b & 16) || (b & 32))
+        return base;
+    const cfg_t *c = cached_cfg(cc, v, N1, N2, j0, j1, j2);
+    return base + c->comp[c->gof[f][0]];
+}
+
+/* For layers [j0a, j0b): initial vertex positions (index space), their cells,
+ * vertex flags (1: a fat cell's centre, 2: one of a split cell's copies), the quads owned by each cell (corner
+ * vertex ids, front/back labels, flags: bits 0-3 fat corners, bits 4-5 axis),
+ * and per fat cell: its cell index and centre vertex, per face the ids of its
+ * extra vertices (group at the FACE_HB side, edge midpoint, group at the
+ * other side), its extra vertices' anchor (the centre) and offset (index
+ * units of the cube's half-size), its first extra triangle (fat_x) and its
+ * quarters ([count, (length, front | back << 16, vertices...)...] at
+ * fat_qoff). fat_base[4 j0 ..] = first fat index, first extra vertex, first
+ * quarter-list slot, first extra triangle of layer j0. */
+MC_EXPORT i64 sn_emit(const void *data, i64 dtype, i64 n0, i64 n1, i64 n2, const u16 *lut, i64 lut_min,
+                      i64 lut_size, i64 j0a, i64 j0b, const u8 *cellbyte, const i64 *row_vbase, const i64 *row_qbase,
+                      const i64 *fat_base, i64 nv_smooth, double *pos, int32_t *vcell, u8 *vflag, int32_t *quad,
+                      u16 *qlab, u8 *qflag, i64 *fat_cell, i64 *fat_v, int32_t *fat_gof, int32_t *tv_anchor,
+                      double *tv_off, i64 *fat_qoff, int32_t *fat_q, i64 *fat_x)
+{
+    vol_t v;
+    vol_init(&v, data, dtype, n0, n1, n2, lut, lut_min, lut_size);
+    i64 N1 = n1 + 1, N2 = n2 + 1;
+    cache_t *cc = (cache_t *)malloc(sizeof(cache_t));
+    u8 *zero = (u8 *)calloc((size_t)(8 * n2 + 8), 1);
+    if (!cc || !zero) {
+        free(cc);
+        free(zero);
+        return -1;
+    }
+    for (int i = 0; i < CACHE; i++)
+        cc->key[i] = -1;
+    cc->next = 0;
+    for (i64 j0 = j0a; j0 < j0b; j0++) {
+        i64 kfat = fat_base[4 * j0], kt = fat_base[4 * j0 + 1], kcap = fat_base[4 * j0 + 2], kx = fat_base[4 * j0 + 3];
+        for (i64 j1 = 0; j1 < N1; j1++) {
+            i64 vid = row_vbase[j0 * N1 + j1], qid = row_qbase[j0 * N1 + j1];
+            if (row_vbase[j0 * N1 + j1 + 1] == vid)
+                continue; /* no surface in this cell row */
+            const void *r[4];
+            cell_rows(&v, j0, j1, zero, r);
+            /* running vertex ids of cell rows (j0, j1), (j0, j1-1), (j0-1, j1), (j0-1, j1-1) */
+            i64 rows[4][2] = {{j0, j1}, {j0, j1 - 1}, {j0 - 1, j1}, {j0 - 1, j1 - 1}};
+            i64 acc[4], cur[4], prev[4], at = 0;
+            const u8 *rb[4];
+            for (int k = 0; k < 4; k++) {
+                int ok = rows[k][0] >= 0 && rows[k][1] >= 0;
+                rb[k] = ok ? cellbyte + (rows[k][0] * N1 + rows[k][1]) * N2 : NULL;
+                acc[k] = ok ? row_vbase[rows[k][0] * N1 + rows[k][1]] : 0;
+                cur[k] = prev[k] = -1;
+            }
+            const u8 *cb = cellbyte + (j0 * N1 + j1) * N2;
+            for (i64 j2 = next_nonzero(cb, 0, N2); j2 < N2; j2 = next_nonzero(cb, j2 + 1, N2)) {
+                /* advance the four rows' vertex counts to j2 */
+                for (int k = 0; k < 4; k++) {
+                    if (!rb[k])
+                        continue;
+                    i64 s_ = 0;
+                    for (i64 x = at; x < j2 - 1; x++)
+                        s_ += rb[k][x] & 15;
+                    if (j2 - 1 >= at) {
+                        acc[k] += s_;
+                        prev[k] = acc[k];
+                        acc[k] += rb[k][j2 - 1] & 15;
+                    } else {
+                        prev[k] = cur[k];
+                    }
+                    cur[k] = acc[k];
+                    acc[k] += rb[k][j2] & 15;
+                }
+                at = j2 + 1;
+                u8 b = cb[j2];
+                u16 L[8];
+                cell_dense(&v, r, j2, L);
+                double cx = (double)j0 - 0.5, cy = (double)j1 - 0.5, cz = (double)j2 - 0.5;
+                int nvs = b & 15;
+                const cfg_t *c = NULL;
+                if (b & 16)
+                    c = cached_cfg(cc, &v, N1, N2, j0, j1, j2);
+                for (int k = 0; k < nvs; k++) {
+                    double px = cx, py = cy, pz = cz;
+                    if (c && !(b & 32)) {
+                        /* a copy: nudged toward the crossing points of its own faces */
+                        double sx = 0, sy = 0, sz = 0;
+                        int n = 0;
+                        for (int f = 0; f < 12; f++) {
+                            if (!(c->crossed >> f & 1) || c->comp[c->gof[f][0]] != k)
+                                continue;
+                            int o0 = FACE_O0[f], o1 = FACE_O1[f];
+                            sx += 0.5 * ((o0 & 1) + (o1 & 1)) - 0.5;
+                            sy += 0.5 * (((o0 >> 1) & 1) + ((o1 >> 1) & 1)) - 0.5;
+                            sz += 0.5 * (((o0 >> 2) & 1) + ((o1 >> 2) & 1)) - 0.5;
+                            n++;
+                        }
+                        px += NUDGE * sx / n;
+                        py += NUDGE * sy / n;
+                        pz += NUDGE * sz / n;
+                    }
+                    pos[3 * (vid + k)] = px;
+                    pos[3 * (vid + k) + 1] = py;
+                    pos[3 * (vid + k) + 2] = pz;
+                    vcell[3 * (vid + k)] = (int32_t)(j0 - 1);
+                    vcell[3 * (vid + k) + 1] = (int32_t)(j1 - 1);
+                    vcell[3 * (vid + k) + 2] = (int32_t)(j2 - 1);
+                    vflag[vid + k] = (b & 32) ? 1 : (nvs > 1 ? 2 : 0);
+                }
+                if (b & 32) {
+                    /* a fat cell: its cube's vertices and quarters */
+                    fat_cell[kfat] = (j0 * N1 + j1) * N2 + j2;
+                    fat_v[kfat] = vid;
+                    int nfc = 0;
+                    for (int h = 0; h < 6; h++)
+                        nfc += c->fc[h] != NONE;
+                    i64 be = nv_smooth + kt + c->ngroup + nfc;
+                    int32_t *gm = fat_gof + 36 * kfat;
+                    for (int f = 0; f < 12; f++) {
+                        int cr = c->crossed >> f & 1;
+                        gm[3 * f] = cr ? (int32_t)(nv_smooth + kt + c->gof[f][0]) : -1;
+                        gm[3 * f + 1] = (int32_t)(be + f);
+                        gm[3 * f + 2] = cr ? (int32_t)(nv_smooth + kt + c->gof[f][1]) : -1;
+                    }
+                    for (int x = 0; x < c->nextra; x++) {
+                        tv_anchor[kt + x] = (int32_t)vid;
+                        extra_offset(c, x, tv_off + 3 * (kt + x));
+                    }
+                    fat_qoff[kfat] = kcap;
+                    fat_x[kfat] = kx;
+                    kx += 2 * c->nface;
+                    fat_q[kcap++] = c->nquarter;
+                    u16 zl = L[c->zoct];
+                    for (int q = 0; q < c->nquarter; q++) {
+                        fat_q[kcap++] = c->qlen[q];
+                        fat_q[kcap++] = (int32_t)L[c->qoct[q]] | ((int32_t)zl << 16);
+                        for (int i = 0; i < c->qlen[q]; i++)
+                            fat_q[kcap++] = (int32_t)(nv_smooth + kt + c->qv[q][i]);
+                        kx += c->qlen[q] - 2;
+                    }
+                    kt += c->nextra;
+                    kfat++;
+                }
+                /* the quads this cell owns: its faces 0, 4, 8 */
+                for (int a = 0; a < 3; a++) {
+                    int o1 = a == 0 ? 1 : (a == 1 ? 2 : 4);
+                    if (L[0] == L[o1])
+                        continue;
+                    u8 fl = (u8)(a << 4);
+                    for (int i = 0; i < 4; i++) {
+                        const u8 *off = QUAD_OFF[a][i];
+                        i64 k0 = j0 - off[0], k1 = j1 - off[1], k2 = j2 - off[2];
+                        int r = (off[0] ? 2 : 0) + (off[1] ? 1 : 0);
+                        i64 base = off[2] ? prev[r] : cur[r];
+                        u8 bb = rb[r][k2];
+                        if (bb & 32)
+                            fl |= (u8)(1u << i);
+                        quad[4 * qid + i] = (int32_t)face_vertex(cc, &v, cellbyte, N1, N2, k0, k1, k2, base,
+                                                                 QUAD_FACE[a][i]);
+                    }
+                    qlab[2 * qid] = L[0];
+                    qlab[2 * qid + 1] = L[o1];
+                    qflag[qid] = fl;
+                    qid++;
+                }
+                vid += nvs;
+            }
+        }
+    }
+    free(cc);
+    free(zero);
+    return 0;
+}
+
+/* ---- pass C: incidence and smoothing stencils ---------------------------- */
+
+/* Vertex -> quad-corner incidence (CSR; entries 4 * quad + corner, in quad order). */
+MC_EXPORT void sn_incidence(const int32_t *quad, i64 nq, i64 nv, i64 *start, int32_t *inc)
+{
+    memset(start, 0, (size_t)(nv + 1) * sizeof(i64));
+    for (i64 i = 0; i < 4 * nq; i++)
+        start[quad[i] + 1]++;
+    for (i64 v = 0; v < nv; v++)
+        start[v + 1] += start[v];
+    i64 *fill = (i64 *)malloc((size_t)nv * sizeof(i64));
+    if (!fill)
+        return;
+    memcpy(fill, start, (size_t)nv * sizeof(i64));
+    for (i64 i = 0; i < 4 * nq; i++)
+        inc[fill[quad[i]]++] = (int32_t)i;
+    free(fill);
+}
+
+static inline uint32_t pair_key(u16 a, u16 b) { return a < b ? ((uint32_t)a << 16) | b : ((uint32_t)b << 16) | a; }
+
+/* Smoothing stencil of vertices [v0, v1): a vertex on one interface averages
+ * all its neighbours; a junction vertex (quads of several label pairs) only
+ * the neighbours along junction edges (edges whose quads have several label
+ * pairs), when it has exactly two; otherwise it stays. With nb == NULL the
+ * stencil sizes go to count[v]; else the neighbours to nb[sstart[v]..]. */
+static void stencil(const int32_t *quad, const u16 *qlab, const i64 *start, const int32_t *inc, i64 v0, i64 v1,
+                    i64 *count, const i64 *sstart, int32_t *nb)
+{
+    for (i64 v = v0; v < v1; v++) {
+        int32_t un[64];
+        uint32_t uk[64];
+        u8 ujunc[64];
+        int nu = 0, junction = 0;
+        uint32_t key0 = 0;
+        for (i64 e = start[v]; e < start[v + 1]; e++) {
+            i64 q = inc[e] >> 2;
+            int i = inc[e] & 3;
+            uint32_t key = pair_key(qlab[2 * q], qlab[2 * q + 1]);
+            if (e == start[v])
+                key0 = key;
+            else if (key != key0)
+                junction = 1;
+            int32_t ends[2] = {quad[4 * q + ((i + 1) & 3)], quad[4 * q + ((i + 3) & 3)]};
+            for (int s = 0; s < 2; s++) {
+                int j;
+                for (j = 0; j < nu; j++)
+                    if (un[j] == ends[s])
+                        break;
+                if (j == nu) {
+                    if (nu == 64)
+                        continue;
+                    un[nu] = ends[s];
+                    uk[nu] = key;
+                    ujunc[nu] = 0;
+                    nu++;
+                } else if (uk[j] != key) {
+                    ujunc[j] = 1;
+                }
+            }
+        }
+        int n = 0;
+        if (!junction) {
+            n = nu;
+            if (nb)
+                for (int j = 0; j < nu; j++)
+                    nb[sstart[v] + j] = un[j];
+        } else {
+            for (int j = 0; j < nu; j++)
+                n += ujunc[j];
+            if (n != 2)
+                n = 0;
+            else if (nb) {
+                int k = 0;
+                for (int j = 0; j < nu; j++)
+                    if (ujunc[j])
+                        nb[sstart[v] + k++] = un[j];
+            }
+        }
+        if (!nb)
+            count[v] = n;
+    }
+}
+
+MC_EXPORT void sn_stencil_count(const int32_t *quad, const u16 *qlab, const i64 *start, const int32_t *inc, i64 v0,
+                                i64 v1, i64 *count)
+{
+    stencil(quad, qlab, start, inc, v0, v1, count, NULL, NULL);
+}
+
+MC_EXPORT void sn_stencil_fill(const int32_t *quad, const u16 *qlab, const i64 *start, const int32_t *inc, i64 v0,
+                               i64 v1, const i64 *sstart, int32_t *nb)
+{
+    stencil(quad, qlab, start, inc, v0, v1, NULL, sstart, nb);
+}
+
+/* ---- pass D: one smoothing pass ---------------------------------------- */
+
+/* A fat cell's centre stays this close to the cell's centre (index units),
+ * so its cube (half-size tau) stays clear of the neighbouring vertices. */
+#define FAT_BOX 0.15
+
+/* xout[v] = xin[v] + w (mean of its stencil - xin[v]), kept inside the box
+ * [cell, cell + 1] of its cell (index space; a fat centre: FAT_BOX about the
+ * cell's centre), for v in [v0, v1). */
+MC_EXPORT void sn_smooth_pass(const double *xin, double *xout, const i64 *sstart, const int32_t *nb,
+                              const int32_t *vcell, const u8 *vflag, double w, i64 v0, i64 v1)
+{
+    for (i64 v = v0; v < v1; v++) {
+        i64 s = sstart[v], e = sstart[v + 1];
+        const double *x = xin + 3 * v;
+        double *o = xout + 3 * v;
+        if (s == e) {
+            o[0] = x[0];
+            o[1] = x[1];
+            o[2] = x[2];
+            continue;
+        }
+        double m[3] = {0, 0, 0};
+        for (i64 k = s; k < e; k++) {
+            const double *y = xin + 3 * (i64)nb[k];
+            m[0] += y[0];
+            m[1] += y[1];
+            m[2] += y[2];
+        }
+        double inv = 1.0 / (double)(e - s), half = vflag[v] ? FAT_BOX : 0.5;
+        for (int d = 0; d < 3; d++) {
+            double p = x[d] + w * (m[d] * inv - x[d]);
+            double lo = (double)vcell[3 * v + d] + 0.5 - half, hi = lo + 2 * half;
+            o[d] = p < lo ? lo : (p > hi ? hi : p);
+        }
+    }
+}
+
+/* ---- world transform, extra vertices ----------------------------------- */
+
+static inline double dist2(const double *V, i64 a, i64 b)
+{
+    double dx = V[3 * a] - V[3 * b], dy = V[3 * a + 1] - V[3 * b + 1], dz = V[3 * a + 2] - V[3 * b + 2];
+    return dx * dx + dy * dy + dz * dz;
+}
+
+
+/* X[v] = M x[v] + t for v in [v0, v1) (index space to world). */
+MC_EXPORT void sn_transform(const double *x, double *X, const double *M, const double *t, i64 v0, i64 v1)
+{
+    for (i64 v = v0; v < v1; v++) {
+        const double *p = x + 3 * v;
+        double *o = X + 3 * v;
+        for (int d = 0; d < 3; d++)
+            o[d] = M[3 * d] * p[0] + M[3 * d + 1] * p[1] + M[3 * d + 2] * p[2] + t[d];
+    }
+}
+
+/* Extra vertices [t0, t1) of the fat cells (world space): the cell's centre
+ * plus M times (tau times the vertex's offset). V holds all vertices; the
+ * extra ones start at nv_smooth. */
+MC_EXPORT void sn_place(double *V, i64 nv_smooth, const int32_t *anchor, const double *off, const double *M,
+                        double tau, i64 t0, i64 t1)
+{
+    for (i64 t = t0; t < t1; t++) {
+        double *o = V + 3 * (nv_smooth + t);
+        const double *a = V + 3 * (i64)anchor[t], *s = off + 3 * t;
+        for (int d = 0; d < 3; d++)
+            o[d] = a[d] + tau * (M[3 * d] * s[0] + M[3 * d + 1] * s[1] + M[3 * d + 2] * s[2]);
+    }
+}
+
+/* ---- pass F: triangles ----------------------------------------------- */
+
+static i64 find_fat(const i64 *fat_v, i64 nfat, i64 v)
+{
+    i64 lo = 0, hi = nfat - 1;
+    while (lo <= hi) {
+        i64 mid = (lo + hi) >> 1;
+        if (fat_v[mid] == v)
+            return mid;
+        if (fat_v[mid] < v)
+            lo = mid + 1;
+        else
+            hi = mid - 1;
+    }
+    return -1;
+}
+
+
+/* Triangles of quads [q0, q1): two per quad at 2q, 2q+1, split along the
+ * shorter diagonal; a quad with fat corners is a polygon (each fat corner
+ * cut by its cell's two extra vertices), fanned from a plain corner, its
+ * further triangles in the fat cells' extra slots (nq2 + fat_x[k] + rank of
+ * the face among the cell's crossed faces). tlab: front, back label. */
+MC_EXPORT void sn_triangulate(const double *V, const int32_t *quad, const u16 *qlab, const u8 *qflag, i64 nq,
+                              const i64 *fat_v, i64 nfat, const int32_t *fat_gof, const i64 *fat_x, i64 q0, i64 q1,
+                              int32_t *tri, u16 *tlab)
+{
+    for (i64 q = q0; q < q1; q++) {
+        const int32_t *c = quad + 4 * q;
+        u8 fl = qflag[q];
+        u16 fr = qlab[2 * q], bk = qlab[2 * q + 1];
+        if (!(fl & 15)) {
+            int d02 = dist2(V, c[0], c[2]) <= dist2(V, c[1], c[3]);
+            int32_t *t = tri + 6 * q;
+            if (d02) {
+                t[0] = c[0], t[1] = c[1], t[2] = c[2], t[3] = c[0], t[4] = c[2], t[5] = c[3];
+            } else {
+                t[0] = c[1], t[1] = c[2], t[2] = c[3], t[3] = c[1], t[4] = c[3], t[5] = c[0];
+            }
+            tlab[4 * q] = tlab[4 * q + 2] = fr;
+            tlab[4 * q + 1] = tlab[4 * q + 3] = bk;
+            continue;
+        }
+        /* A quad with cut corners: corner i is either a plain vertex or the
+         * notch (t_in, e, t_out) of a fat cell. Triangulated as the inner
+         * quad (plain corners and notch vertices e, split along its shorter
+         * diagonal) plus, along each side with a notched end, the strip
+         * between the side and the inner quad: valid for any pattern of cut
+         * corners, and every diagonal it draws ends at a notch vertex e,
+         * which no other quad has. */
+        int a = (fl >> 4) & 3;
+        int32_t tin[4], e[4], tout[4];
+        i64 slot[10];
+        int ns = 0;
+        slot[ns++] = 2 * q;
+        slot[ns++] = 2 * q + 1;
+        for (int i = 0; i < 4; i++) {
+            if (fl >> i & 1) {
+                i64 k = find_fat(fat_v, nfat, c[i]);
+                int f = QUAD_FACE[a][i], nx = next_side(f);
+                const int32_t *gm = fat_gof + 36 * k;
+                tin[i] = gm[3 * f + 2 * (1 - nx)];
+                e[i] = gm[3 * f + 1];
+                tout[i] = gm[3 * f + 2 * nx];
+                int rank = 0;
+                for (int f2 = 0; f2 < f; f2++)
+                    rank += gm[3 * f2] >= 0;
+                slot[ns++] = 2 * nq + fat_x[k] + 2 * rank;
+                slot[ns++] = 2 * nq + fat_x[k] + 2 * rank + 1;
+            } else {
+                tin[i] = tout[i] = e[i] = c[i];
+            }
+        }
+        int32_t out[30];
+        int nt = 0;
+#define TRI(x, y, z) (out[3 * nt] = (x), out[3 * nt + 1] = (y), out[3 * nt + 2] = (z), nt++)
+        if (dist2(V, e[0], e[2]) <= dist2(V, e[1], e[3])) {
+            TRI(e[0], e[1], e[2]);
+            TRI(e[0], e[2], e[3]);
+        } else {
+            TRI(e[1], e[2], e[3]);
+            TRI(e[1], e[3], e[0]);
+        }
+        for (int i = 0; i < 4; i++) {
+            int j = (i + 1) & 3, fi = fl >> i & 1, fj = fl >> j & 1;
+            if (fi && fj) {
+                TRI(e[i], tout[i], tin[j]);
+                TRI(e[i], tin[j], e[j]);
+            } else if (fi) {
+                TRI(e[i], tout[i], e[j]);
+            } else if (fj) {
+                TRI(e[i], tin[j], e[j]);
+            }
+        }
+#undef TRI
+        for (int k = 0; k < nt; k++) {
+            int32_t *t = tri + 3 * slot[k];
+            t[0] = out[3 * k];
+            t[1] = out[3 * k + 1];
+            t[2] = out[3 * k + 2];
+            tlab[2 * slot[k]] = fr;
+            tlab[2 * slot[k] + 1] = bk;
+        }
+    }
+}
+
+/* Quarter triangles of fat cells [k0, k1), fanned from the cube corner,
+ * after the cell's notch slots (nq2 + fat_x[k] + 2 crossed faces). */
+MC_EXPORT void sn_quarters(const int32_t *fat_gof, const i64 *fat_x, const i64 *fat_qoff, const int32_t *fat_q,
+                           i64 nq, i64 k0, i64 k1, int32_t *tri, u16 *tlab)
+{
+    for (i64 k = k0; k < k1; k++) {
+        const int32_t *gm = fat_gof + 36 * k;
+        i64 s = 2 * nq + fat_x[k];
+        for (int f = 0; f < 12; f++)
+            s += 2 * (gm[3 * f] >= 0);
+        const int32_t *cp = fat_q + fat_qoff[k];
+        int nqr = cp[0];
+        cp++;
+        for (int r = 0; r < nqr; r++) {
+            int len = cp[0];
+            u16 fr = (u16)(cp[1] & 0xffff), bk = (u16)((cp[1] >> 16) & 0xffff);
+            const int32_t *pv = cp + 2;
+            int apex = len - 2; /* the corner */
+            for (int j = 1; j < len - 1; j++) {
+                int32_t *t = tri + 3 * s;
+                t[0] = pv[apex];
+                t[1] = pv[(apex + j) % len];
+                t[2] = pv[(apex + j + 1) % len];
+                tlab[2 * s] = fr;
+                tlab[2 * s + 1] = bk;
+                s++;
+            }
+            cp += 2 + len;
+        }
+    }
+}
+
+/* ---- volume correction ------------------------------------------------ */
+
+/* Per label: six times the signed volume and twice the area of its
+ * triangles [t0, t1) (front label counts a triangle as is, back label
+ * reversed), coordinates taken relative to o. out: (nlab, 2), added to. */
+MC_EXPORT void sn_label_volumes(const double *V, const int32_t *tri, const u16 *tlab, const double *o, i64 t0, i64 t1,
+                                double *out)
+{
+    for (i64 t = t0; t < t1; t++) {
+        const double *a = V + 3 * (i64)tri[3 * t], *b = V + 3 * (i64)tri[3 * t + 1], *c = V + 3 * (i64)tri[3 * t + 2];
+        double ax = a[0] - o[0], ay = a[1] - o[1], az = a[2] - o[2];
+        double bx = b[0] - o[0], by = b[1] - o[1], bz = b[2] - o[2];
+        double cx = c[0] - o[0], cy = c[1] - o[1], cz = c[2] - o[2];
+        double v6 = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx);
+        double ux = bx - ax, uy = by - ay, uz = bz - az, wx = cx - ax, wy = cy - ay, wz = cz - az;
+        double nx = uy * wz - uz * wy, ny = uz * wx - ux * wz, nz = ux * wy - uy * wx;
+        double a2 = sqrt(nx * nx + ny * ny + nz * nz);
+        u16 f = tlab[2 * t], k = tlab[2 * t + 1];
+        out[2 * f] += v6;
+        out[2 * f + 1] += a2;
+        out[2 * k] -= v6;
+        out[2 * k + 1] += a2;
+    }
+}
+
+/* Xout[v] = X[v] + sum over its quads of (d[front] - d[back]) N_q / sum |N_q|
+ * (N_q: the quad's vector area, pointing from front to back), v in [v0, v1):
+ * a label-pair offset along the surface normal that keeps every shared
+ * vertex shared. Vertices of split and fat cells stay (vflag). */
+MC_EXPORT void sn_offset(const double *X, double *Xout, const int32_t *quad, const u16 *qlab, const i64 *start,
+                         const int32_t *inc, const u8 *vflag, const double *dl, i64 v0, i64 v1)
+{
+    for (i64 v = v0; v < v1; v++) {
+        double s[3] = {0, 0, 0}, wsum = 0;
+        if (vflag[v]) { /* split and fat cells keep their sheets apart: not moved */
+            Xout[3 * v] = X[3 * v];
+            Xout[3 * v + 1] = X[3 * v + 1];
+            Xout[3 * v + 2] = X[3 * v + 2];
+            continue;
+        }
+        for (i64 e = start[v]; e < start[v + 1]; e++) {
+            i64 q = inc[e] >> 2;
+            const int32_t *c = quad + 4 * q;
+            const double *p0 = X + 3 * (i64)c[0], *p1 = X + 3 * (i64)c[1], *p2 = X + 3 * (i64)c[2],
+                         *p3 = X + 3 * (i64)c[3];
+            double ux = p2[0] - p0[0], uy = p2[1] - p0[1], uz = p2[2] - p0[2];
+            double wx = p3[0] - p1[0], wy = p3[1] - p1[1], wz = p3[2] - p1[2];
+            double nx = 0.5 * (uy * wz - uz * wy), ny = 0.5 * (uz * wx - ux * wz), nz = 0.5 * (ux * wy - uy * wx);
+            double a = sqrt(nx * nx + ny * ny + nz * nz);
+            if (a <= 0)
+                continue;
+            double d = dl[qlab[2 * q]] - dl[qlab[2 * q + 1]];
+            s[0] += d * nx;
+            s[1] += d * ny;
+            s[2] += d * nz;
+            wsum += a;
+        }
+        for (int k = 0; k < 3; k++)
+            Xout[3 * v + k] = X[3 * v + k] + (wsum > 0 ? s[k] / wsum : 0.0);
+    }
+}
+
+/* The linear map from per-label offsets d to label volume changes for the
+ * offset of sn_offset, over vertices [v0, v1): with S_L(v) the outward
+ * vector area of label L's quads at v and W(v) the sum of their areas,
+ * dV_M = sum_L K[M, L] d_L with K[M, L] = sum_v S_M(v).S_L(v) / (4 W(v))
+ * (a quarter of each quad's area per corner). Labels 0 (background) and
+ * vertices that do not move (vflag) are left out. Entries go to
+ * (key[i] = M * (nlab + 1) + L with M <= L, val[i]), at most cap of them;
+ * returns their number, or -1 when cap is too small. */
+MC_EXPORT i64 sn_volume_matrix(const double *X, const int32_t *quad, const u16 *qlab, const i64 *start,
+                               const int32_t *inc, const u8 *vflag, i64 nlab, i64 v0, i64 v1, i64 *key, double *val,
+                               i64 cap)
+{
+    /* open addressing over a table twice the capacity */
+    i64 size = 16;
+    while (size < 2 * cap)
+        size <<= 1;
+    i64 *slot = (i64 *)malloc((size_t)size * sizeof(i64));
+    if (!slot)
+        return -2;
+    for (i64 i = 0; i < size; i++)
+        slot[i] = -1;
+    i64 n = 0;
+    for (i64 v = v0; v < v1; v++) {
+        if (vflag[v])
+            continue;
+        u16 lab[16];
+        double S[16][3], W = 0;
+        int nl = 0;
+        for (i64 e = start[v]; e < start[v + 1]; e++) {
+            i64 q = inc[e] >> 2;
+            const int32_t *c = quad + 4 * q;
+            const double *p0 = X + 3 * (i64)c[0], *p1 = X + 3 * (i64)c[1], *p2 = X + 3 * (i64)c[2],
+                         *p3 = X + 3 * (i64)c[3];
+            double ux = p2[0] - p0[0], uy = p2[1] - p0[1], uz = p2[2] - p0[2];
+            double wx = p3[0] - p1[0], wy = p3[1] - p1[1], wz = p3[2] - p1[2];
+            double N[3] = {0.5 * (uy * wz - uz * wy), 0.5 * (uz * wx - ux * wz), 0.5 * (ux * wy - uy * wx)};
+            W += sqrt(N[0] * N[0] + N[1] * N[1] + N[2] * N[2]);
+            for (int side = 0; side < 2; side++) {
+                u16 l = qlab[2 * q + side];
+                if (!l)
+                    continue;
+                int j = 0;
+                while (j < nl && lab[j] != l)
+                    j++;
+                if (j == nl) {
+                    if (nl == 16)
+                        continue;
+                    lab[nl] = l;
+                    S[nl][0] = S[nl][1] = S[nl][2] = 0;
+                    nl++;
+                }
+                double sg = side ? -1.0 : 1.0;
+                S[j][0] += sg * N[0];
+                S[j][1] += sg * N[1];
+                S[j][2] += sg * N[2];
+            }
+        }
+        if (W <= 0)
+            continue;
+        for (int a = 0; a < nl; a++)
+            for (int b = 0; b < nl; b++) {
+                if (lab[a] > lab[b])
+                    continue;
+                double x = (S[a][0] * S[b][0] + S[a][1] * S[b][1] + S[a][2] * S[b][2]) / (4 * W);
+                i64 k = (i64)lab[a] * (nlab + 1) + lab[b];
+                uint64_t h = ((uint64_t)k * 0x9E3779B97F4A7C15ull) >> 20;
+                i64 i = (i64)(h & (uint64_t)(size - 1));
+                while (slot[i] >= 0 && key[slot[i]] != k)
+                    i = (i + 1) & (size - 1);
+                if (slot[i] < 0) {
+                    if (n == cap) {
+                        free(slot);
+                        return -1;
+                    }
+                    slot[i] = n;
+                    key[n] = k;
+                    val[n] = 0;
+                    n++;
+                }
+                val[slot[i]] += x;
+            }
+    }
+    free(slot);
+    return n;
+}
+
+/* ---- per-label face lists and meshes ------------------------------------ */
+
+/* Counting sort of the triangles by label: entries[start[l]..start[l+1]]
+ * = 2 t + (1 if label l is the triangle's back label). */
+MC_EXPORT void sn_label_lists(const u16 *tlab, i64 nt, i64 nlab, i64 *start, i64 *entries)
+{
+    memset(start, 0, (size_t)(nlab + 2) * sizeof(i64));
+    for (i64 i = 0; i < 2 * nt; i++)
+        start[tlab[i] + 1]++;
+    for (i64 l = 0; l <= nlab; l++)
+        start[l + 1] += start[l];
+    i64 *fill = (i64 *)malloc((size_t)(nlab + 1) * sizeof(i64));
+    if (!fill)
+        return;
+    memcpy(fill, start, (size_t)(nlab + 1) * sizeof(i64));
+    for (i64 t = 0; t < nt; t++) {
+        entries[fill[tlab[2 * t]]++] = 2 * t;
+        entries[fill[tlab[2 * t + 1]]++] = 2 * t + 1;
+    }
+    free(fill);
+}
+
+/* One label's compact mesh from entries [e0, e1): faces (oriented for the
+ * label) with vertices renumbered in order of first use. map: n-vertex
+ * scratch filled with -1 on entry and left so. Returns the vertex count. */
+MC_EXPORT i64 sn_label_mesh(const double *V, const int32_t *tri, const i64 *entries, i64 e0, i64 e1, int32_t *map,
+                            i64 *faces, double *verts)
+{
+    i64 n = 0;
+    for (i64 e = e0; e < e1; e++) {
+        i64 t = entries[e] >> 1;
+        int rev = (int)(entries[e] & 1);
+        int32_t ids[3] = {tri[3 * t], tri[3 * t + (rev ? 2 : 1)], tri[3 * t + (rev ? 1 : 2)]};
+        for (int k = 0; k < 3; k++) {
+            int32_t g = ids[k];
+            if (map[g] < 0) {
+                map[g] = (int32_t)n;
+                verts[3 * n] = V[3 * (i64)g];
+                verts[3 * n + 1] = V[3 * (i64)g + 1];
+                verts[3 * n + 2] = V[3 * (i64)g + 2];
+                n++;
+            }
+            faces[3 * (e - e0) + k] = map[g];
+        }
+    }
+    for (i64 e = e0; e < e1; e++) {
+        i64 t = entries[e] >> 1;
+        map[tri[3 * t]] = map[tri[3 * t + 1]] = map[tri[3 * t + 2]] = -1;
+    }
+    return n;
+}
+
+/* Histogram of a volume's values (offset by vmin) over elements [a, b),
+ * added to counts (nbin entries; values outside are not counted). */
+MC_EXPORT void sn_histogram(const void *data, i64 dtype, i64 vmin, i64 nbin, i64 a, i64 b, i64 *counts)
+{
+#define HIST(T)                                                                                                        \
+    do {                                                                                                               \
+        const T *p = (const T *)data;                                                                                  \
+        for (i64 i = a; i < b; i++) {                                                                                  \
+            i64 k = (i64)p[i] - vmin;                                                                                  \
+            if (k >= 0 && k < nbin)                                                                                    \
+                counts[k]++;                                                                                           \
+        }                                                                                                              \
+    } while (0)
+    switch ((int)dtype) {
+    case DT_U8: HIST(uint8_t); break;
+    case DT_I8: HIST(int8_t); break;
+    case DT_U16: HIST(uint16_t); break;
+    case DT_I16: HIST(int16_t); break;
+    case DT_U32: HIST(uint32_t); break;
+    case DT_I32: HIST(int32_t); break;
+    default: HIST(int64_t); break;
+    }
+#undef HIST
+}
+
+/* Smallest and largest value over elements [a, b) into out[0], out[1]. */
+MC_EXPORT void sn_minmax(const void *data, i64 dtype, i64 a, i64 b, i64 *out)
+{
+    i64 lo = INT64_MAX, hi = INT64_MIN;
+#define MM(T)                                                                                                          \
+    do {                                                                                                               \
+        const T *p = (const T *)data;                                                                                  \
+        for (i64 i = a; i < b; i++) {                                                                                  \
+            i64 x = (i64)p[i];                                                                                         \
+            if (x < lo)                                                                                                \
+                lo = x;                                                                                                \
+            if (x > hi)                                                                                                \
+                hi = x;                                                                                                \
+        }                                                                                                              \
+    } while (0)
+    switch ((int)dtype) {
+    case DT_U8: MM(uint8_t); break;
+    case DT_I8: MM(int8_t); break;
+    case DT_U16: MM(uint16_t); break;
+    case DT_I16: MM(int16_t); break;
+    case DT_U32: MM(uint32_t); break;
+    case DT_I32: MM(int32_t); break;
+    default: MM(int64_t); break;
+    }
+#undef MM
+    out[0] = lo;
+    out[1] = hi;
+}

@@ -1,0 +1,478 @@
+"""Every label's surface from one sweep over a label map (multi-label surface nets).
+
+How it works
+------------
+* **One pass, shared boundaries.** Each voxel face between two different
+  labels becomes one quad whose corners are the vertices of the four 2x2x2
+  voxel blocks ("cells") around that voxel edge; every cell has one vertex
+  (or a few, see below) shared by all the labels meeting there. The quad is
+  split into two triangles once; label A uses them as they are, label B
+  reversed, so two touching labels share vertices and triangles exactly: no
+  gap, no overlap. Unselected labels count as background.
+* **Manifold for every label.** Where a label touches itself only along an
+  edge or at a corner, or three or more labels meet in patterns where no
+  shared vertex can be a single fan for every label, the cell's vertex is
+  split (copies) or replaced by a small polyhedron (a "fat" cell, see
+  ``native/surface_nets.c``). Every label's mesh is closed, edge- and
+  vertex-manifold and consistently wound on its own; distinct vertices never
+  share a position. Proven by exhaustive tests over the 2x2x2
+  configurations and random multi-label volumes (tests/test_surface_nets.py).
+* **Smoothing** is Taubin's lambda|mu filter (as :mod:`mcube.stages.smooth`:
+  lambda 0.5, pass band 0.1, ``smoothing_iterations`` pairs), constrained
+  per label and to the voxels: a vertex on one interface averages all its
+  neighbours, a vertex on a junction curve (three or more labels) only its
+  two neighbours along that curve, a vertex where junction curves meet stays,
+  and every vertex stays inside its cell's box. Plain Laplacian smoothing
+  (vtkSurfaceNets3D's) shrinks structures of a few voxels' radius by 5-15 %
+  and flattens one-voxel vessels to a line; lambda|mu does not.
+* **Volume.** The unsmoothed surface (``raw=True``) encloses exactly the
+  voxel volume. After smoothing, each label's remaining volume error is
+  removed by an offset along the surface normal per label pair: a vertex on
+  the interface of labels A and B moves by ``d_A - d_B`` (``d`` of the
+  background and of unselected labels is 0), solved by a few Jacobi sweeps so
+  that every selected label's mesh volume equals its voxel volume.
+* **Memory:** the label map is read in place (any integer dtype, C or
+  Fortran order) through a lookup table to dense label indices; the only
+  full-volume array is one byte per cell. No per-label volume is made.
+
+The result, :class:`LabelSurfaces`, holds the shared vertices (world LPS
+mm), the shared triangles with their two labels, per-label triangle lists
+and voxel counts; :meth:`LabelSurfaces.mesh` gives one label's compact
+:class:`~mcube.model.Mesh`.
+"""
+from __future__ import annotations
+
+import ctypes
+import math
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.ctypeslib import ndpointer
+
+from ..errors import UsageError
+from ..model import Mesh, Volume
+from ..native import F64, I32, I64, U8, f64, i64, kernel, parallel
+
+U16 = ndpointer(dtype=np.uint16, flags="C_CONTIGUOUS")
+PTR = ctypes.c_void_p
+
+#: Default lambda|mu pairs (the same filter and default as mcube.stages.smooth).
+DEFAULT_ITERATIONS = 10
+DEFAULT_RELAXATION = 0.5
+DEFAULT_PASS_BAND = 0.1
+#: Volume correction stops when every label is within this relative error.
+VOLUME_RTOL = 1e-4
+VOLUME_STEPS = 3
+#: Labels smaller than this (voxels) are not offset: specks that smoothing shrinks stay so.
+MIN_MATCHED_VOXELS = 64
+#: Largest offset, in voxels.
+MAX_OFFSET_VOXELS = 1.0
+#: Fat cells: half-size of the small cube about the centre, in voxels.
+FAT_TAU = 0.15
+
+_DTYPES = {np.dtype(np.uint8): 0, np.dtype(np.int8): 1, np.dtype(np.uint16): 2, np.dtype(np.int16): 3,
+           np.dtype(np.uint32): 4, np.dtype(np.int32): 5, np.dtype(np.int64): 6}
+
+_classify = kernel("sn_classify", [PTR, i64, i64, i64, i64, U16, i64, i64, i64, i64, U8, I64, I64, I64], i64)
+_emit = kernel("sn_emit", [PTR, i64, i64, i64, i64, U16, i64, i64, i64, i64, U8, I64, I64, I64, i64,
+                           F64, I32, U8, I32, U16, U8, I64, I64, I32, I32, F64, I64, I32, I64], i64)
+_incidence = kernel("sn_incidence", [I32, i64, i64, I64, I32])
+_stencil_count = kernel("sn_stencil_count", [I32, U16, I64, I32, i64, i64, I64])
+_stencil_fill = kernel("sn_stencil_fill", [I32, U16, I64, I32, i64, i64, I64, I32])
+_smooth_pass = kernel("sn_smooth_pass", [F64, F64, I64, I32, I32, U8, f64, i64, i64])
+_transform = kernel("sn_transform", [F64, F64, F64, F64, i64, i64])
+_place = kernel("sn_place", [F64, i64, I32, F64, F64, f64, i64, i64])
+_triangulate = kernel("sn_triangulate", [F64, I32, U16, U8, i64, I64, i64, I32, I64, i64, i64, I32, U16])
+_quarters = kernel("sn_quarters", [I32, I64, I64, I32, i64, i64, i64, I32, U16])
+_label_volumes = kernel("sn_label_volumes", [F64, I32, U16, F64, i64, i64, F64])
+_volume_matrix = kernel("sn_volume_matrix", [F64, I32, U16, I64, I32, U8, i64, i64, i64, I64, F64, i64], i64)
+_offset = kernel("sn_offset", [F64, F64, I32, U16, I64, I32, U8, F64, i64, i64])
+_label_lists = kernel("sn_label_lists", [U16, i64, i64, I64, I64])
+_label_mesh = kernel("sn_label_mesh", [F64, I32, I64, i64, i64, I32, I64, F64], i64)
+_histogram = kernel("sn_histogram", [PTR, i64, i64, i64, i64, i64, I64])
+_minmax = kernel("sn_minmax", [PTR, i64, i64, i64, I64])
+
+#: Label ranges up to this size are counted with a histogram (else numpy.unique).
+_HIST_MAX = 1 << 24
+
+
+@dataclass
+class LabelSurfaces:
+    """The surfaces of a label map's selected labels, sharing vertices and triangles.
+
+    Attributes
+    ----------
+    vertices : (N, 3) float64
+        World LPS millimetres (some vertices are used by no triangle).
+    triangles : (T, 3) int32
+        Each wound outward for ``tri_labels[:, 0]`` (its front label) and
+        used reversed by ``tri_labels[:, 1]``; label values, 0 for
+        background or an unselected label.
+    labels : (L,) int64
+        The selected label values present, ascending.
+    voxel_counts : (L,) int64
+        Voxels of each label in the map.
+    voxel_size_mm3 : float
+    stats : dict
+        Cells with split vertices, fat cells, unresolved cells, timings.
+    """
+
+    vertices: np.ndarray
+    triangles: np.ndarray
+    tri_labels: np.ndarray
+    labels: np.ndarray
+    voxel_counts: np.ndarray
+    voxel_size_mm3: float
+    stats: dict = field(default_factory=dict)
+    _dense: np.ndarray | None = None  # (T, 2) uint16 dense indices of tri_labels
+    _start: np.ndarray | None = None
+    _entries: np.ndarray | None = None
+    _scratch: threading.local = field(default_factory=threading.local)
+
+    def __post_init__(self) -> None:
+        if self._start is None:
+            nlab = len(self.labels)
+            self._start = np.zeros(nlab + 2, np.int64)
+            self._entries = np.empty(2 * len(self.triangles), np.int64)
+            _label_lists(np.ascontiguousarray(self._dense), len(self.triangles), nlab, self._start, self._entries)
+
+    def index(self, label: int) -> int:
+        """Position of a label value in :attr:`labels`."""
+        k = int(np.searchsorted(self.labels, label))
+        if k >= len(self.labels) or self.labels[k] != label:
+            raise KeyError(label)
+        return k
+
+    def n_faces(self, label: int) -> int:
+        k = self.index(label) + 1
+        return int(self._start[k + 1] - self._start[k])
+
+    def voxel_volume_mm3(self, label: int) -> float:
+        return float(self.voxel_counts[self.index(label)] * self.voxel_size_mm3)
+
+    def mesh(self, label: int) -> Mesh:
+        """One label's closed mesh: its triangles, outward, over its own vertices."""
+        k = self.index(label) + 1
+        e0, e1 = int(self._start[k]), int(self._start[k + 1])
+        scratch = getattr(self._scratch, "map", None)
+        if scratch is None or len(scratch) != len(self.vertices):
+            scratch = self._scratch.map = np.full(len(self.vertices), -1, np.int32)
+        faces = np.empty((e1 - e0, 3), np.int64)
+        verts = np.empty((min(len(self.vertices), 3 * (e1 - e0)), 3), np.float64)
+        n = _label_mesh(self.vertices, self.triangles, self._entries, e0, e1, scratch, faces, verts)
+        return Mesh(verts[:n].copy(), faces, label=int(label))
+
+    def meshes(self) -> list[Mesh]:
+        return [self.mesh(int(v)) for v in self.labels]
+
+    def volumes_mm3(self) -> np.ndarray:
+        """Signed mesh volume of every label (one pass over the shared triangles)."""
+        return _volumes(self.vertices, self.triangles, self._dense, len(self.labels))[0][1:]
+
+    def face_labels(self, label: int) -> np.ndarray:
+        """Per face of :meth:`mesh`: the label on the other side (0: background/unselected)."""
+        k = self.index(label) + 1
+        ent = self._entries[self._start[k]:self._start[k + 1]]
+        t, rev = ent >> 1, ent & 1
+        return self.tri_labels[t, 1 - rev]
+
+
+# ---------------------------------------------------------------------------
+# Label values -> dense indices
+# ---------------------------------------------------------------------------
+
+def _as_kernel_array(data: np.ndarray) -> tuple[np.ndarray, tuple[int, int, int]]:
+    """A C-contiguous integer view (or copy) of the map and the axis order it is in."""
+    if data.dtype == np.bool_:
+        data = data.view(np.uint8)
+    if data.dtype not in _DTYPES:
+        if data.dtype.kind == "f":
+            if not np.all(np.isfinite(data)) or not np.array_equal(data, np.round(data)):
+                raise UsageError("label maps need integer label values")
+            data = data.astype(np.int64 if np.abs(data).max() >= 2**31 else np.int32)
+        elif data.dtype == np.uint64:
+            if data.max() >= 2**63:
+                raise UsageError("label values beyond 2**63 are not supported")
+            data = data.astype(np.int64)
+        else:
+            data = data.astype(np.int64)
+    if data.flags.c_contiguous:
+        return data, (0, 1, 2)
+    if data.flags.f_contiguous:
+        return data.T, (2, 1, 0)
+    return np.ascontiguousarray(data), (0, 1, 2)
+
+
+def _count_values(arr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(values, counts) of every value present in a C-contiguous integer array."""
+    code, n = _DTYPES[arr.dtype], arr.size
+    ptr = arr.ctypes.data
+    if n == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    if arr.dtype.itemsize == 1:
+        vmin, vmax = (0, 255) if arr.dtype == np.uint8 else (-128, 127)
+    elif arr.dtype.itemsize == 2:
+        vmin, vmax = (0, 65535) if arr.dtype == np.uint16 else (-32768, 32767)
+    else:
+        parts = parallel(lambda a, b: _mm(ptr, code, a, b), n, min_items=1 << 20)
+        vmin, vmax = min(p[0] for p in parts), max(p[1] for p in parts)
+    nbin = vmax - vmin + 1
+    if nbin > _HIST_MAX:
+        vals, counts = np.unique(arr, return_counts=True)
+        return vals.astype(np.int64), counts.astype(np.int64)
+
+    def hist(a, b):
+        c = np.zeros(nbin, np.int64)
+        _histogram(ptr, code, vmin, nbin, a, b, c)
+        return c
+
+    counts = sum(parallel(hist, n, min_items=1 << 22))
+    vals = np.flatnonzero(counts)
+    return vals + vmin, counts[vals]
+
+
+def _mm(ptr, code, a, b):
+    out = np.zeros(2, np.int64)
+    _minmax(ptr, code, a, b, out)
+    return int(out[0]), int(out[1])
+
+
+# ---------------------------------------------------------------------------
+# The engine
+# ---------------------------------------------------------------------------
+
+def _volumes(V, T, dense, nlab):
+    """Per dense label (0 = other): signed volume and area of its triangles."""
+    o = V.mean(axis=0) if len(V) else np.zeros(3)
+
+    def part(a, b):
+        out = np.zeros((nlab + 1, 2))
+        _label_volumes(V, T, dense, o, a, b, out)
+        return out
+
+    acc = sum(parallel(part, len(T), min_items=1 << 16))
+    if isinstance(acc, int):
+        acc = np.zeros((nlab + 1, 2))
+    return acc[:, 0] / 6.0, acc[:, 1] / 2.0
+
+
+def _volume_matrix_of(V, quad, qlab, start, inc, vflag, nvs, nlab):
+    """The sparse (nlab+1)^2 matrix K of sn_volume_matrix (dV = K d), symmetric."""
+    from scipy.sparse import coo_matrix
+
+    def part(a, b):
+        cap = 4 * (nlab + 1) + 1024
+        while True:
+            key = np.empty(cap, np.int64)
+            val = np.empty(cap, np.float64)
+            n = _volume_matrix(V, quad, qlab, start, inc, vflag, nlab, a, b, key, val, cap)
+            if n == -2:
+                raise MemoryError("surface nets: out of memory")
+            if n >= 0:
+                return key[:n], val[:n]
+            cap *= 4
+
+    parts = parallel(part, nvs, min_items=1 << 15)
+    key = np.concatenate([p[0] for p in parts])
+    val = np.concatenate([p[1] for p in parts])
+    m, l = key // (nlab + 1), key % (nlab + 1)
+    off = m != l
+    rows = np.concatenate([m, l[off]])
+    cols = np.concatenate([l, m[off]])
+    vals = np.concatenate([val, val[off]])
+    return coo_matrix((vals, (rows, cols)), shape=(nlab + 1, nlab + 1)).tocsr()
+
+
+def _match_volumes(V, T, tl, quad, qlab, start, inc, vflag, nvs, nlab, target, counts, sign, dmax, place):
+    """Offsets per label (Newton steps on the linear map K) until each label
+    of at least MIN_MATCHED_VOXELS voxels has its voxel volume."""
+    from scipy.sparse import diags
+    from scipy.sparse.linalg import spsolve
+
+    active = np.flatnonzero(counts >= MIN_MATCHED_VOXELS) + 1
+    if not len(active):
+        return V, 0
+    K = _volume_matrix_of(V, quad, qlab, start, inc, vflag, nvs, nlab)[active][:, active]
+    K = (K + diags(np.full(len(active), 1e-12 * max(float(K.diagonal().max()), 1e-300)))).tocsc()
+    steps = 0
+    for steps in range(1, VOLUME_STEPS + 1):
+        vol, _ = _volumes(V, T, tl, nlab)
+        err = (target - vol)[active]
+        if np.all(np.abs(err) <= VOLUME_RTOL * target[active]):
+            steps -= 1
+            break
+        d = np.zeros(nlab + 1)
+        d[active] = sign * np.clip(np.atleast_1d(spsolve(K, err)), -dmax, dmax)
+        Vn = np.empty_like(V)
+        parallel(lambda a, b: _offset(V, Vn, quad, qlab, start, inc, vflag, d, a, b), nvs, min_items=1 << 15)
+        Vn[nvs:] = V[nvs:]
+        V = Vn
+        place(V)
+    return V, steps
+
+
+def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = DEFAULT_ITERATIONS,
+                   relaxation: float = DEFAULT_RELAXATION, pass_band: float = DEFAULT_PASS_BAND,
+                   raw: bool = False, preserve_volume: bool = True) -> LabelSurfaces:
+    """Surfaces of the selected labels of a label map, in one pass.
+
+    Parameters
+    ----------
+    volume : Volume
+        A label map (any integer dtype; values are label ids, 0 background).
+    labels : iterable of int, optional
+        Label values to mesh (default: every non-zero value present). Other
+        labels count as background.
+    smoothing_iterations : int
+        lambda|mu pairs (0: none).
+    relaxation, pass_band : float
+        lambda, and the pass-band frequency that sets mu (Taubin 1995).
+    raw : bool
+        The unsmoothed voxel surface (exactly the voxel volume), no volume step.
+    preserve_volume : bool
+        Offset the smoothed surfaces so each label's mesh volume equals its voxel volume.
+    """
+    import time
+
+    t_start = time.perf_counter()
+    arr, perm = _as_kernel_array(volume.data)
+    code = _DTYPES[arr.dtype]
+    n0, n1, n2 = (int(s) for s in arr.shape)
+    vals, counts = _count_values(arr)
+    present = vals[vals != 0]
+    if labels is None:
+        sel = present
+    else:
+        want = np.unique(np.asarray(list(labels), dtype=np.int64))
+        sel = present[np.isin(present, want)]
+    if len(sel) > 65535:
+        raise UsageError(f"{len(sel)} labels selected; at most 65535 at once")
+    sel_counts = counts[np.searchsorted(vals, sel)] if len(sel) else np.zeros(0, np.int64)
+    lut_min = int(sel[0]) if len(sel) else 0
+    lut_size = int(sel[-1] - sel[0] + 1) if len(sel) else 1
+    if lut_size > _HIST_MAX:  # sparse huge ids: a dense copy of the map instead of a huge table
+        dense = np.zeros(arr.shape, np.uint16)
+        idx = np.searchsorted(sel, arr)
+        hit = (idx < len(sel)) & (sel[np.minimum(idx, len(sel) - 1)] == arr)
+        dense[hit] = (idx[hit] + 1).astype(np.uint16)
+        arr, code, lut_min, lut_size = dense, _DTYPES[np.dtype(np.uint16)], 0, len(sel) + 1
+        lut = np.arange(lut_size, dtype=np.uint16)
+    else:
+        lut = np.zeros(lut_size, np.uint16)
+        lut[sel - lut_min] = np.arange(1, len(sel) + 1, dtype=np.uint16)
+    ptr = arr.ctypes.data
+    N0, N1, N2 = n0 + 1, n1 + 1, n2 + 1
+    nlab = len(sel)
+    stats = {"labels": nlab}
+
+    # Pass A: classify every cell.
+    cellbyte = np.zeros(N0 * N1 * N2, np.uint8)
+    row_nv = np.zeros(N0 * N1, np.int64)
+    row_nq = np.zeros(N0 * N1, np.int64)
+    layer = np.zeros((N0, 5), np.int64)
+
+    def classify(a, b):
+        if _classify(ptr, code, n0, n1, n2, lut, lut_min, lut_size, a, b, cellbyte, row_nv, row_nq, layer) < 0:
+            raise MemoryError("surface nets: out of memory")
+
+    parallel(classify, N0)
+    row_vbase = np.zeros(N0 * N1 + 1, np.int64)
+    np.cumsum(row_nv, out=row_vbase[1:])
+    row_qbase = np.zeros(N0 * N1 + 1, np.int64)
+    np.cumsum(row_nq, out=row_qbase[1:])
+    nvs, nq = int(row_vbase[-1]), int(row_qbase[-1])
+    fat_base = np.zeros((N0 + 1, 4), np.int64)
+    np.cumsum(layer[:, [0, 1, 3, 2]], axis=0, out=fat_base[1:])
+    nfat, ntv, ncap, nxtra = (int(x) for x in fat_base[-1])
+    if nvs + ntv >= 2**31 - 1 or 4 * nq >= 2**31 - 1:
+        raise UsageError("label map too large for one surface-nets pass")
+    stats.update(quads=nq, fat_cells=nfat, split_cells=int(layer[:, 4].sum()))
+
+    # Pass B: vertices, quads, fat cells.
+    pos = np.empty((nvs, 3), np.float64)
+    vcell = np.empty((nvs, 3), np.int32)
+    vflag = np.empty(nvs, np.uint8)
+    quad = np.empty((nq, 4), np.int32)
+    qlab = np.empty((nq, 2), np.uint16)
+    qflag = np.empty(nq, np.uint8)
+    fat_cell = np.empty(nfat, np.int64)
+    fat_v = np.empty(nfat, np.int64)
+    fat_gof = np.empty((nfat, 36), np.int32)
+    tv_anchor = np.empty(ntv, np.int32)
+    tv_off = np.empty((ntv, 3), np.float64)
+    fat_qoff = np.empty(nfat, np.int64)
+    fat_q = np.empty(max(ncap, 1), np.int32)
+    fat_x = np.empty(nfat, np.int64)
+    fb = np.ascontiguousarray(fat_base[:-1])
+
+    def emit(a, b):
+        if _emit(ptr, code, n0, n1, n2, lut, lut_min, lut_size, a, b, cellbyte, row_vbase, row_qbase, fb, nvs,
+                 pos, vcell, vflag, quad, qlab, qflag, fat_cell, fat_v, fat_gof, tv_anchor, tv_off,
+                 fat_qoff, fat_q, fat_x) < 0:
+            raise MemoryError("surface nets: out of memory")
+
+    parallel(emit, N0)
+    del cellbyte
+    t_extract = time.perf_counter()
+
+    # Smoothing graph and passes.
+    start = np.empty(nvs + 1, np.int64)
+    inc = np.empty(4 * nq, np.int32)
+    _incidence(quad, nq, nvs, start, inc)
+    x = pos
+    if not raw and smoothing_iterations > 0:
+        cnt = np.empty(nvs, np.int64)
+        parallel(lambda a, b: _stencil_count(quad, qlab, start, inc, a, b, cnt), nvs, min_items=1 << 15)
+        sstart = np.zeros(nvs + 1, np.int64)
+        np.cumsum(cnt, out=sstart[1:])
+        nb = np.empty(int(sstart[-1]), np.int32)
+        parallel(lambda a, b: _stencil_fill(quad, qlab, start, inc, a, b, sstart, nb), nvs, min_items=1 << 15)
+        mu = 1.0 / (pass_band - 1.0 / relaxation)
+        y = np.empty_like(x)
+        x = x.copy()
+        for w in [relaxation, mu] * int(smoothing_iterations):
+            parallel(lambda a, b: _smooth_pass(x, y, sstart, nb, vcell, vflag, w, a, b), nvs, min_items=1 << 15)
+            x, y = y, x
+        del y, sstart, nb
+    t_smooth = time.perf_counter()
+
+    # World coordinates.
+    A = np.asarray(volume.affine, dtype=np.float64)
+    M = np.ascontiguousarray(A[:3, :3][:, list(perm)])
+    tvec = np.ascontiguousarray(A[:3, 3])
+    V = np.empty((nvs + ntv, 3), np.float64)
+    parallel(lambda a, b: _transform(x, V, M, tvec, a, b), nvs, min_items=1 << 16)
+    del x, pos
+
+    def place(V):
+        if ntv:
+            _place(V, nvs, tv_anchor, tv_off, M, FAT_TAU, 0, ntv)
+
+    place(V)
+    nt = 2 * nq + nxtra
+    T = np.full((nt, 3), -1, np.int32)
+    tl = np.empty((nt, 2), np.uint16)
+    parallel(lambda a, b: _triangulate(V, quad, qlab, qflag, nq, fat_v, nfat, fat_gof, fat_x, a, b, T, tl), nq,
+             min_items=1 << 15)
+    if nfat:
+        _quarters(fat_gof, fat_x, fat_qoff, fat_q, nq, 0, nfat, T, tl)
+    if np.linalg.det(M) < 0:
+        T[:, [1, 2]] = T[:, [2, 1]]
+        qflip = True
+    else:
+        qflip = False
+
+    # Volume: offsets per label pair so that every label has its voxel volume.
+    target = np.zeros(nlab + 1)
+    target[1:] = sel_counts * abs(float(np.linalg.det(A[:3, :3])))
+    sweeps = 0
+    if not raw and preserve_volume and smoothing_iterations > 0 and nlab:
+        V, sweeps = _match_volumes(V, T, tl, quad, qlab, start, inc, vflag, nvs, nlab, target, sel_counts,
+                                   -1.0 if qflip else 1.0, MAX_OFFSET_VOXELS * float(volume.spacing.min()), place)
+    stats.update(volume_steps=sweeps, seconds_extract=round(t_extract - t_start, 4),
+                 seconds_smooth=round(t_smooth - t_extract, 4),
+                 seconds_total=round(time.perf_counter() - t_start, 4))
+    labels_of = np.concatenate([[0], sel]).astype(np.int64)
+    return LabelSurfaces(V, T, labels_of[tl], sel.astype(np.int64), sel_counts.astype(np.int64),
+                         abs(float(np.linalg.det(A[:3, :3]))), stats, _dense=tl)
