@@ -87,14 +87,13 @@ typedef struct {
     u8 gn[12];
     u8 comp[12];     /* copy of each group, numbered in face order */
     u8 piece[8];     /* piece (root octant) of each octant */
-    /* fat cells: the label Z filling a small cube about the cell's centre;
-     * the cube's extra vertices (the groups first, then a face centre for
-     * each half-axis without group, the 12 edge midpoints, the 8 corners);
-     * the quarters of its faces that border octants not labelled Z, each a
+    /* fat cells: the label Z filling a small octahedron about the cell's
+     * centre; its vertices (the groups first, then one for each half-axis
+     * without group); its faces toward octants not labelled Z, each a
      * cyclic vertex list outward for its octant's label */
     u8 zoct, nextra, nquarter;
     u8 fc[6];
-    u8 qlen[24], qoct[24], qv[24][5];
+    u8 qlen[8], qoct[8], qv[8][6];
 } cfg_t;
 
 static inline int uf_find(u8 *p, int x)
@@ -230,13 +229,9 @@ static void cell_config(const u16 *L, cfg_t *c)
     }
 }
 
-/* Offset (in units of the cube's half-size, index space) of extra vertex x of a fat cell. */
+/* Offset (in units of the octahedron's radius, index space) of extra vertex x of a fat cell. */
 static void extra_offset(const cfg_t *c, int x, double *off)
 {
-    int nfc = 0;
-    for (int h = 0; h < 6; h++)
-        nfc += c->fc[h] != NONE;
-    int be = c->ngroup + nfc, bc = be + 12;
     off[0] = off[1] = off[2] = 0;
     if (x < c->ngroup) {
         int h = c->gh[x], a = h >> 1;
@@ -244,31 +239,24 @@ static void extra_offset(const cfg_t *c, int x, double *off)
         if (c->gsep[x] != NONE)
             for (int d = 0; d < 3; d++)
                 if (d != a)
-                    off[d] = 0.4 * (2 * ((c->gsep[x] >> d) & 1) - 1);
-    } else if (x < be) {
+                    off[d] = 0.3 * (2 * ((c->gsep[x] >> d) & 1) - 1);
+    } else {
         for (int h = 0; h < 6; h++)
             if (c->fc[h] == x)
                 off[h >> 1] = 2 * (h & 1) - 1;
-    } else if (x < bc) {
-        int f = x - be, a = f >> 2, b = a == 0 ? 1 : 0, cc = a == 2 ? 1 : 2;
-        off[b] = 2 * (f & 1) - 1;
-        off[cc] = 2 * ((f >> 1) & 1) - 1;
-    } else {
-        int o = x - bc;
-        for (int d = 0; d < 3; d++)
-            off[d] = 2 * ((o >> d) & 1) - 1;
     }
 }
 
-/* The fat construction of a cell: a small cube about its centre is given to
- * Z (the label of most of its octants, then the highest id); every other
- * octant gets, on each of the cube's three faces it borders, a quarter of
- * that face as its interface with Z, and every quad of the cell loses the
- * corner inside the cube. This is the surface of a partition (the octants
- * minus the cube, plus the cube), so every label is manifold there whatever
- * the configuration; the checkerboard squares keep their two groups apart on
- * the cube face (two face-centre vertices, the connecting octants' quarters
- * joining them). */
+/* The fat construction of a cell: a small octahedron about its centre
+ * (vertices on the six half-axes) is given to Z (the label of most of its
+ * octants, then the highest id); each other octant's interface with Z is the
+ * octahedron face it looks at, and every quad of the cell loses the corner
+ * inside the octahedron (cut along the octahedron edge in its plane). This is
+ * the surface of a partition (the octants minus the octahedron, plus the
+ * octahedron), so every label is manifold there whatever the configuration;
+ * a checkerboard square keeps its two groups apart (two vertices on that
+ * half-axis, offset toward the octants they wrap, joined by an edge of the
+ * connecting octants' faces). */
 static void cell_fat(const u16 *L, cfg_t *c)
 {
     int zo = 0, zn = 0;
@@ -283,61 +271,60 @@ static void cell_fat(const u16 *L, cfg_t *c)
     }
     c->zoct = (u8)zo;
     int k = c->ngroup;
+    u8 hv[6];
     for (int h = 0; h < 6; h++) {
-        int has = 0;
+        int g1 = NONE;
         for (int g = 0; g < c->ngroup; g++)
-            has |= c->gh[g] == h;
-        c->fc[h] = has ? NONE : (u8)k++;
+            if (c->gh[g] == h && g1 == NONE)
+                g1 = g;
+        c->fc[h] = g1 == NONE ? (u8)k++ : NONE;
+        hv[h] = g1 == NONE ? c->fc[h] : (u8)g1; /* the vertex of an uncrossed face at h */
     }
-    int be = k, bc = k + 12;
-    c->nextra = (u8)(k + 20);
+    c->nextra = (u8)k;
     c->nquarter = 0;
     for (int o = 0; o < 8; o++) {
         if (L[o] == L[zo])
             continue;
+        int q = c->nquarter++, n = 0;
+        c->qoct[q] = (u8)o;
         for (int a = 0; a < 3; a++) {
-            int sd = (o >> a) & 1, h = 2 * a + sd, i = 0;
-            while (SQ_OCT[h][i] != o)
-                i++;
-            int gp = SQ_FACE[h][(i + 3) & 3], gn = SQ_FACE[h][i];
-            int vp = c->gof[gp][FACE_HB[gp] == h ? 0 : 1], vn = c->gof[gn][FACE_HB[gn] == h ? 0 : 1];
-            if (vp == NONE || vn == NONE) {
-                /* an uncrossed face: the half-axis has at most one group, whose vertex is its face centre */
-                int hv = c->fc[h];
-                for (int g = 0; g < c->ngroup; g++)
-                    if (c->gh[g] == h)
-                        hv = g;
-                if (vp == NONE)
-                    vp = hv;
-                if (vn == NONE)
-                    vn = hv;
+            /* the vertices at o's half-axis on axis a: entering from the face
+             * shared with the previous axis, leaving by the face shared with the next */
+            int h = 2 * a + ((o >> a) & 1);
+            int vs[2];
+            for (int side = 0; side < 2; side++) {
+                int other = (a + (side ? 1 : 2)) % 3; /* previous axis, then next axis */
+                int ax = 3 - a - other;               /* the face's own axis: the third one */
+                int f = 0;
+                for (f = 0; f < 12; f++)
+                    if ((f >> 2) == ax && (FACE_O0[f] == (o & ~(1 << ax)) ))
+                        break;
+                int g = c->gof[f][FACE_HB[f] == h ? 0 : 1];
+                vs[side] = g == NONE ? hv[h] : g;
             }
-            int q = c->nquarter++, n = 0;
-            c->qoct[q] = (u8)o;
-            c->qv[q][n++] = (u8)vp;
-            if (vn != vp)
-                c->qv[q][n++] = (u8)vn;
-            c->qv[q][n++] = (u8)(be + gn);
-            c->qv[q][n++] = (u8)(bc + o);
-            c->qv[q][n++] = (u8)(be + gp);
-            c->qlen[q] = (u8)n;
-            /* outward for the octant's label: toward the cube's centre */
-            double nrm[3] = {0, 0, 0}, P[5][3];
-            for (int j = 0; j < n; j++)
-                extra_offset(c, c->qv[q][j], P[j]);
-            for (int j = 0; j < n; j++) {
-                const double *u = P[j], *w = P[(j + 1) % n];
-                nrm[0] += (u[1] - w[1]) * (u[2] + w[2]);
-                nrm[1] += (u[2] - w[2]) * (u[0] + w[0]);
-                nrm[2] += (u[0] - w[0]) * (u[1] + w[1]);
-            }
-            if (nrm[a] * (2 * sd - 1) > 0)
-                for (int x = 0, y = n - 1; x < y; x++, y--) {
-                    u8 t = c->qv[q][x];
-                    c->qv[q][x] = c->qv[q][y];
-                    c->qv[q][y] = t;
-                }
+            c->qv[q][n++] = (u8)vs[0];
+            if (vs[1] != vs[0])
+                c->qv[q][n++] = (u8)vs[1];
         }
+        c->qlen[q] = (u8)n;
+        /* outward for the octant's label: toward the centre */
+        double nrm[3] = {0, 0, 0}, P[6][3], dot = 0;
+        for (int j = 0; j < n; j++)
+            extra_offset(c, c->qv[q][j], P[j]);
+        for (int j = 0; j < n; j++) {
+            const double *u = P[j], *w = P[(j + 1) % n];
+            nrm[0] += (u[1] - w[1]) * (u[2] + w[2]);
+            nrm[1] += (u[2] - w[2]) * (u[0] + w[0]);
+            nrm[2] += (u[0] - w[0]) * (u[1] + w[1]);
+        }
+        for (int d = 0; d < 3; d++)
+            dot += nrm[d] * (2 * ((o >> d) & 1) - 1);
+        if (dot > 0)
+            for (int x = 0, y = n - 1; x < y; x++, y--) {
+                u8 t = c->qv[q][x];
+                c->qv[q][x] = c->qv[q][y];
+                c->qv[q][y] = t;
+            }
     }
 }
 
@@ -632,7 +619,7 @@ MC_EXPORT i64 sn_classify(const void *data, i64 dtype, i64 n0, i64 n1, i64 n2, c
                     }
                     st[0] += 1;
                     st[1] += c.nextra;
-                    st[2] += 2 * c.nface + qt;
+                    st[2] += c.nface + qt;
                     st[3] += 1 + ql;
                 }
             }
@@ -711,7 +698,7 @@ MC_EXPORT i64 sn_emit(const void *data, i64 dtype, i64 n0, i64 n1, i64 n2, const
                       i64 lut_size, i64 j0a, i64 j0b, const u8 *cellbyte, const i64 *row_vbase, const i64 *row_qbase,
                       const i64 *fat_base, i64 nv_smooth, double *pos, int32_t *vcell, u8 *vflag, int32_t *quad,
                       u16 *qlab, u8 *qflag, i64 *fat_cell, i64 *fat_v, int32_t *fat_gof, int32_t *tv_anchor,
-                      double *tv_off, i64 *fat_qoff, int32_t *fat_q, i64 *fat_x)
+                      int32_t *tv_toward, double *tv_off, i64 *fat_qoff, int32_t *fat_q, i64 *fat_x)
 {
     vol_t v;
     vol_init(&v, data, dtype, n0, n1, n2, lut, lut_min, lut_size);
@@ -803,24 +790,33 @@ MC_EXPORT i64 sn_emit(const void *data, i64 dtype, i64 n0, i64 n1, i64 n2, const
                     /* a fat cell: its cube's vertices and quarters */
                     fat_cell[kfat] = (j0 * N1 + j1) * N2 + j2;
                     fat_v[kfat] = vid;
-                    int nfc = 0;
-                    for (int h = 0; h < 6; h++)
-                        nfc += c->fc[h] != NONE;
-                    i64 be = nv_smooth + kt + c->ngroup + nfc;
-                    int32_t *gm = fat_gof + 36 * kfat;
+                    int32_t *gm = fat_gof + 24 * kfat;
                     for (int f = 0; f < 12; f++) {
                         int cr = c->crossed >> f & 1;
-                        gm[3 * f] = cr ? (int32_t)(nv_smooth + kt + c->gof[f][0]) : -1;
-                        gm[3 * f + 1] = (int32_t)(be + f);
-                        gm[3 * f + 2] = cr ? (int32_t)(nv_smooth + kt + c->gof[f][1]) : -1;
+                        gm[2 * f] = cr ? (int32_t)(nv_smooth + kt + c->gof[f][0]) : -1;
+                        gm[2 * f + 1] = cr ? (int32_t)(nv_smooth + kt + c->gof[f][1]) : -1;
                     }
                     for (int x = 0; x < c->nextra; x++) {
                         tv_anchor[kt + x] = (int32_t)vid;
+                        tv_toward[kt + x] = -1;
                         extra_offset(c, x, tv_off + 3 * (kt + x));
+                        if (x >= c->ngroup)
+                            continue;
+                        /* a group's vertex goes on the mesh edge to the neighbour across its half-axis */
+                        int h = c->gh[x], ax = h >> 1, side = h & 1;
+                        i64 w0 = j0 + (ax == 0 ? (side ? 1 : -1) : 0);
+                        i64 w1 = j1 + (ax == 1 ? (side ? 1 : -1) : 0);
+                        i64 w2 = j2 + (ax == 2 ? (side ? 1 : -1) : 0);
+                        int f = c->gface[x][0];
+                        int f2 = (FACE_HB[f] >> 1) == ax ? (f ^ 1) : (f ^ 2);
+                        i64 wb = cell_vbase(cellbyte, row_vbase, N1, N2, w0, w1, w2);
+                        tv_toward[kt + x] = (int32_t)face_vertex(cc, &v, cellbyte, N1, N2, w0, w1, w2, wb, f2);
+                        double *o = tv_off + 3 * (kt + x);
+                        o[ax] = 0; /* keep only the sideways offset of a split half-axis */
                     }
                     fat_qoff[kfat] = kcap;
                     fat_x[kfat] = kx;
-                    kx += 2 * c->nface;
+                    kx += c->nface;
                     fat_q[kcap++] = c->nquarter;
                     u16 zl = L[c->zoct];
                     for (int q = 0; q < c->nquarter; q++) {
@@ -891,7 +887,7 @@ static inline uint32_t pair_key(u16 a, u16 b) { return a < b ? ((uint32_t)a << 1
  * pairs), when it has exactly two; otherwise it stays. With nb == NULL the
  * stencil sizes go to count[v]; else the neighbours to nb[sstart[v]..]. */
 static void stencil(const int32_t *quad, const u16 *qlab, const i64 *start, const int32_t *inc, i64 v0, i64 v1,
-                    i64 *count, const i64 *sstart, int32_t *nb)
+                    i64 *count, const i64 *sstart, int32_t *nb, u8 *vflag)
 {
     for (i64 v = v0; v < v1; v++) {
         int32_t un[64];
@@ -945,19 +941,21 @@ static void stencil(const int32_t *quad, const u16 *qlab, const i64 *start, cons
         }
         if (!nb)
             count[v] = n;
+        if (vflag && junction)
+            vflag[v] |= 4;
     }
 }
 
 MC_EXPORT void sn_stencil_count(const int32_t *quad, const u16 *qlab, const i64 *start, const int32_t *inc, i64 v0,
-                                i64 v1, i64 *count)
+                                i64 v1, i64 *count, u8 *vflag)
 {
-    stencil(quad, qlab, start, inc, v0, v1, count, NULL, NULL);
+    stencil(quad, qlab, start, inc, v0, v1, count, NULL, NULL, vflag);
 }
 
 MC_EXPORT void sn_stencil_fill(const int32_t *quad, const u16 *qlab, const i64 *start, const int32_t *inc, i64 v0,
                                i64 v1, const i64 *sstart, int32_t *nb)
 {
-    stencil(quad, qlab, start, inc, v0, v1, NULL, sstart, nb);
+    stencil(quad, qlab, start, inc, v0, v1, NULL, sstart, nb, NULL);
 }
 
 /* ---- pass D: one smoothing pass ---------------------------------------- */
@@ -965,12 +963,14 @@ MC_EXPORT void sn_stencil_fill(const int32_t *quad, const u16 *qlab, const i64 *
 /* A fat cell's centre stays this close to the cell's centre (index units),
  * so its cube (half-size tau) stays clear of the neighbouring vertices. */
 #define FAT_BOX 0.15
+/* Junction vertices and copies: a tighter box (folds start there). */
+#define JBOX 0.25
 
 /* xout[v] = xin[v] + w (mean of its stencil - xin[v]), kept inside the box
  * [cell, cell + 1] of its cell (index space; a fat centre: FAT_BOX about the
  * cell's centre), for v in [v0, v1). */
 MC_EXPORT void sn_smooth_pass(const double *xin, double *xout, const i64 *sstart, const int32_t *nb,
-                              const int32_t *vcell, const u8 *vflag, double w, i64 v0, i64 v1)
+                              const int32_t *vcell, const u8 *vflag, double w, double box, i64 v0, i64 v1)
 {
     for (i64 v = v0; v < v1; v++) {
         i64 s = sstart[v], e = sstart[v + 1];
@@ -989,7 +989,7 @@ MC_EXPORT void sn_smooth_pass(const double *xin, double *xout, const i64 *sstart
             m[1] += y[1];
             m[2] += y[2];
         }
-        double inv = 1.0 / (double)(e - s), half = vflag[v] ? FAT_BOX : 0.5;
+        double inv = 1.0 / (double)(e - s), half = (vflag[v] & 3) == 1 ? FAT_BOX : (vflag[v] & 6 ? JBOX : box);
         for (int d = 0; d < 3; d++) {
             double p = x[d] + w * (m[d] * inv - x[d]);
             double lo = (double)vcell[3 * v + d] + 0.5 - half, hi = lo + 2 * half;
@@ -1018,17 +1018,22 @@ MC_EXPORT void sn_transform(const double *x, double *X, const double *M, const d
     }
 }
 
-/* Extra vertices [t0, t1) of the fat cells (world space): the cell's centre
- * plus M times (tau times the vertex's offset). V holds all vertices; the
- * extra ones start at nv_smooth. */
-MC_EXPORT void sn_place(double *V, i64 nv_smooth, const int32_t *anchor, const double *off, const double *M,
-                        double tau, i64 t0, i64 t1)
+/* Extra vertices [t0, t1) of the fat cells (world space): a group's vertex
+ * a fraction tau of the way along the mesh edge from the cell's centre to the
+ * neighbour across its half-axis (plus, on a split half-axis, a sideways
+ * offset of tau times its offset, index units mapped by M); a vertex on a
+ * half-axis without mesh edge tau voxels along that axis. V holds all
+ * vertices; the extra ones start at nv_smooth. */
+MC_EXPORT void sn_place(double *V, i64 nv_smooth, const int32_t *anchor, const int32_t *toward, const double *off,
+                        const double *M, double tau, i64 t0, i64 t1)
 {
     for (i64 t = t0; t < t1; t++) {
         double *o = V + 3 * (nv_smooth + t);
         const double *a = V + 3 * (i64)anchor[t], *s = off + 3 * t;
+        const double *b = toward[t] >= 0 ? V + 3 * (i64)toward[t] : NULL;
         for (int d = 0; d < 3; d++)
-            o[d] = a[d] + tau * (M[3 * d] * s[0] + M[3 * d + 1] * s[1] + M[3 * d + 2] * s[2]);
+            o[d] = a[d] + (b ? tau * (b[d] - a[d]) : 0.0) +
+                   tau * (M[3 * d] * s[0] + M[3 * d + 1] * s[1] + M[3 * d + 2] * s[2]);
     }
 }
 
@@ -1075,79 +1080,71 @@ MC_EXPORT void sn_triangulate(const double *V, const int32_t *quad, const u16 *q
             tlab[4 * q + 1] = tlab[4 * q + 3] = bk;
             continue;
         }
-        /* A quad with cut corners: corner i is either a plain vertex or the
-         * notch (t_in, e, t_out) of a fat cell. Triangulated as the inner
-         * quad (plain corners and notch vertices e, split along its shorter
-         * diagonal) plus, along each side with a notched end, the strip
-         * between the side and the inner quad: valid for any pattern of cut
-         * corners, and every diagonal it draws ends at a notch vertex e,
-         * which no other quad has. */
+        /* A quad with cut corners: each fat corner is replaced by the edge
+         * (t_in, t_out) where the octahedron meets the quad's plane, which
+         * leaves a convex polygon (unsmoothed); it is split by cutting, each
+         * time, the corner with the shortest diagonal. Every diagonal joins
+         * vertices of two different cells of this quad, which no other face
+         * joins. */
         int a = (fl >> 4) & 3;
-        int32_t tin[4], e[4], tout[4];
-        i64 slot[10];
-        int ns = 0;
+        int32_t P[8];
+        i64 slot[6];
+        int np = 0, ns = 0;
         slot[ns++] = 2 * q;
         slot[ns++] = 2 * q + 1;
         for (int i = 0; i < 4; i++) {
             if (fl >> i & 1) {
                 i64 k = find_fat(fat_v, nfat, c[i]);
                 int f = QUAD_FACE[a][i], nx = next_side(f);
-                const int32_t *gm = fat_gof + 36 * k;
-                tin[i] = gm[3 * f + 2 * (1 - nx)];
-                e[i] = gm[3 * f + 1];
-                tout[i] = gm[3 * f + 2 * nx];
+                const int32_t *gm = fat_gof + 24 * k;
+                P[np++] = gm[2 * f + 1 - nx];
+                P[np++] = gm[2 * f + nx];
                 int rank = 0;
                 for (int f2 = 0; f2 < f; f2++)
-                    rank += gm[3 * f2] >= 0;
-                slot[ns++] = 2 * nq + fat_x[k] + 2 * rank;
-                slot[ns++] = 2 * nq + fat_x[k] + 2 * rank + 1;
+                    rank += gm[2 * f2] >= 0;
+                slot[ns++] = 2 * nq + fat_x[k] + rank;
             } else {
-                tin[i] = tout[i] = e[i] = c[i];
+                P[np++] = c[i];
             }
         }
-        int32_t out[30];
-        int nt = 0;
-#define TRI(x, y, z) (out[3 * nt] = (x), out[3 * nt + 1] = (y), out[3 * nt + 2] = (z), nt++)
-        if (dist2(V, e[0], e[2]) <= dist2(V, e[1], e[3])) {
-            TRI(e[0], e[1], e[2]);
-            TRI(e[0], e[2], e[3]);
-        } else {
-            TRI(e[1], e[2], e[3]);
-            TRI(e[1], e[3], e[0]);
-        }
-        for (int i = 0; i < 4; i++) {
-            int j = (i + 1) & 3, fi = fl >> i & 1, fj = fl >> j & 1;
-            if (fi && fj) {
-                TRI(e[i], tout[i], tin[j]);
-                TRI(e[i], tin[j], e[j]);
-            } else if (fi) {
-                TRI(e[i], tout[i], e[j]);
-            } else if (fj) {
-                TRI(e[i], tin[j], e[j]);
+        int idx[8], m = np;
+        for (int i = 0; i < np; i++)
+            idx[i] = i;
+        for (int k = 0; k < np - 2; k++) {
+            int best = 0;
+            if (m > 3) {
+                double bd = -1;
+                for (int j = 0; j < m; j++) {
+                    double d = dist2(V, P[idx[(j + m - 1) % m]], P[idx[(j + 1) % m]]);
+                    if (bd < 0 || d < bd) {
+                        bd = d;
+                        best = j;
+                    }
+                }
             }
-        }
-#undef TRI
-        for (int k = 0; k < nt; k++) {
             int32_t *t = tri + 3 * slot[k];
-            t[0] = out[3 * k];
-            t[1] = out[3 * k + 1];
-            t[2] = out[3 * k + 2];
+            t[0] = P[idx[(best + m - 1) % m]];
+            t[1] = P[idx[best]];
+            t[2] = P[idx[(best + 1) % m]];
             tlab[2 * slot[k]] = fr;
             tlab[2 * slot[k] + 1] = bk;
+            for (int j = best; j < m - 1; j++)
+                idx[j] = idx[j + 1];
+            m--;
         }
     }
 }
 
-/* Quarter triangles of fat cells [k0, k1), fanned from the cube corner,
- * after the cell's notch slots (nq2 + fat_x[k] + 2 crossed faces). */
+/* Octahedron face triangles of fat cells [k0, k1) (each a fan of its convex
+ * polygon), after the cell's corner slots (nq2 + fat_x[k] + crossed faces). */
 MC_EXPORT void sn_quarters(const int32_t *fat_gof, const i64 *fat_x, const i64 *fat_qoff, const int32_t *fat_q,
                            i64 nq, i64 k0, i64 k1, int32_t *tri, u16 *tlab)
 {
     for (i64 k = k0; k < k1; k++) {
-        const int32_t *gm = fat_gof + 36 * k;
+        const int32_t *gm = fat_gof + 24 * k;
         i64 s = 2 * nq + fat_x[k];
         for (int f = 0; f < 12; f++)
-            s += 2 * (gm[3 * f] >= 0);
+            s += gm[2 * f] >= 0;
         const int32_t *cp = fat_q + fat_qoff[k];
         int nqr = cp[0];
         cp++;
@@ -1155,12 +1152,11 @@ MC_EXPORT void sn_quarters(const int32_t *fat_gof, const i64 *fat_x, const i64 *
             int len = cp[0];
             u16 fr = (u16)(cp[1] & 0xffff), bk = (u16)((cp[1] >> 16) & 0xffff);
             const int32_t *pv = cp + 2;
-            int apex = len - 2; /* the corner */
             for (int j = 1; j < len - 1; j++) {
                 int32_t *t = tri + 3 * s;
-                t[0] = pv[apex];
-                t[1] = pv[(apex + j) % len];
-                t[2] = pv[(apex + j + 1) % len];
+                t[0] = pv[0];
+                t[1] = pv[j];
+                t[2] = pv[j + 1];
                 tlab[2 * s] = fr;
                 tlab[2 * s + 1] = bk;
                 s++;
@@ -1204,7 +1200,7 @@ MC_EXPORT void sn_offset(const double *X, double *Xout, const int32_t *quad, con
 {
     for (i64 v = v0; v < v1; v++) {
         double s[3] = {0, 0, 0}, wsum = 0;
-        if (vflag[v]) { /* split and fat cells keep their sheets apart: not moved */
+        if (vflag[v] & 3) { /* split and fat cells keep their sheets apart: not moved */
             Xout[3 * v] = X[3 * v];
             Xout[3 * v + 1] = X[3 * v + 1];
             Xout[3 * v + 2] = X[3 * v + 2];
@@ -1255,7 +1251,7 @@ MC_EXPORT i64 sn_volume_matrix(const double *X, const int32_t *quad, const u16 *
         slot[i] = -1;
     i64 n = 0;
     for (i64 v = v0; v < v1; v++) {
-        if (vflag[v])
+        if (vflag[v] & 3)
             continue;
         u16 lab[16];
         double S[16][3], W = 0;

@@ -68,21 +68,23 @@ VOLUME_STEPS = 3
 MIN_MATCHED_VOXELS = 64
 #: Largest offset, in voxels.
 MAX_OFFSET_VOXELS = 1.0
-#: Fat cells: half-size of the small cube about the centre, in voxels.
-FAT_TAU = 0.15
+#: Fat cells: radius of the small octahedron about the centre, in voxels.
+FAT_TAU = 0.2
+#: Smoothing keeps every vertex this close to its cell's centre (voxels, per axis).
+BOX = 0.5
 
 _DTYPES = {np.dtype(np.uint8): 0, np.dtype(np.int8): 1, np.dtype(np.uint16): 2, np.dtype(np.int16): 3,
            np.dtype(np.uint32): 4, np.dtype(np.int32): 5, np.dtype(np.int64): 6}
 
 _classify = kernel("sn_classify", [PTR, i64, i64, i64, i64, U16, i64, i64, i64, i64, U8, I64, I64, I64], i64)
 _emit = kernel("sn_emit", [PTR, i64, i64, i64, i64, U16, i64, i64, i64, i64, U8, I64, I64, I64, i64,
-                           F64, I32, U8, I32, U16, U8, I64, I64, I32, I32, F64, I64, I32, I64], i64)
+                           F64, I32, U8, I32, U16, U8, I64, I64, I32, I32, I32, F64, I64, I32, I64], i64)
 _incidence = kernel("sn_incidence", [I32, i64, i64, I64, I32])
-_stencil_count = kernel("sn_stencil_count", [I32, U16, I64, I32, i64, i64, I64])
+_stencil_count = kernel("sn_stencil_count", [I32, U16, I64, I32, i64, i64, I64, U8])
 _stencil_fill = kernel("sn_stencil_fill", [I32, U16, I64, I32, i64, i64, I64, I32])
-_smooth_pass = kernel("sn_smooth_pass", [F64, F64, I64, I32, I32, U8, f64, i64, i64])
+_smooth_pass = kernel("sn_smooth_pass", [F64, F64, I64, I32, I32, U8, f64, f64, i64, i64])
 _transform = kernel("sn_transform", [F64, F64, F64, F64, i64, i64])
-_place = kernel("sn_place", [F64, i64, I32, F64, F64, f64, i64, i64])
+_place = kernel("sn_place", [F64, i64, I32, I32, F64, F64, f64, i64, i64])
 _triangulate = kernel("sn_triangulate", [F64, I32, U16, U8, i64, I64, i64, I32, I64, i64, i64, I32, U16])
 _quarters = kernel("sn_quarters", [I32, I64, I64, I32, i64, i64, i64, I32, U16])
 _label_volumes = kernel("sn_label_volumes", [F64, I32, U16, F64, i64, i64, F64])
@@ -398,8 +400,9 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
     qflag = np.empty(nq, np.uint8)
     fat_cell = np.empty(nfat, np.int64)
     fat_v = np.empty(nfat, np.int64)
-    fat_gof = np.empty((nfat, 36), np.int32)
+    fat_gof = np.empty((nfat, 24), np.int32)
     tv_anchor = np.empty(ntv, np.int32)
+    tv_toward = np.empty(ntv, np.int32)
     tv_off = np.empty((ntv, 3), np.float64)
     fat_qoff = np.empty(nfat, np.int64)
     fat_q = np.empty(max(ncap, 1), np.int32)
@@ -408,7 +411,7 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
 
     def emit(a, b):
         if _emit(ptr, code, n0, n1, n2, lut, lut_min, lut_size, a, b, cellbyte, row_vbase, row_qbase, fb, nvs,
-                 pos, vcell, vflag, quad, qlab, qflag, fat_cell, fat_v, fat_gof, tv_anchor, tv_off,
+                 pos, vcell, vflag, quad, qlab, qflag, fat_cell, fat_v, fat_gof, tv_anchor, tv_toward, tv_off,
                  fat_qoff, fat_q, fat_x) < 0:
             raise MemoryError("surface nets: out of memory")
 
@@ -423,7 +426,7 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
     x = pos
     if not raw and smoothing_iterations > 0:
         cnt = np.empty(nvs, np.int64)
-        parallel(lambda a, b: _stencil_count(quad, qlab, start, inc, a, b, cnt), nvs, min_items=1 << 15)
+        parallel(lambda a, b: _stencil_count(quad, qlab, start, inc, a, b, cnt, vflag), nvs, min_items=1 << 15)
         sstart = np.zeros(nvs + 1, np.int64)
         np.cumsum(cnt, out=sstart[1:])
         nb = np.empty(int(sstart[-1]), np.int32)
@@ -432,7 +435,7 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
         y = np.empty_like(x)
         x = x.copy()
         for w in [relaxation, mu] * int(smoothing_iterations):
-            parallel(lambda a, b: _smooth_pass(x, y, sstart, nb, vcell, vflag, w, a, b), nvs, min_items=1 << 15)
+            parallel(lambda a, b: _smooth_pass(x, y, sstart, nb, vcell, vflag, w, BOX, a, b), nvs, min_items=1 << 15)
             x, y = y, x
         del y, sstart, nb
     t_smooth = time.perf_counter()
@@ -447,7 +450,7 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
 
     def place(V):
         if ntv:
-            _place(V, nvs, tv_anchor, tv_off, M, FAT_TAU, 0, ntv)
+            _place(V, nvs, tv_anchor, tv_toward, tv_off, M, FAT_TAU, 0, ntv)
 
     place(V)
     nt = 2 * nq + nxtra
