@@ -470,52 +470,96 @@ static inline i64 next_nonzero(const u8 *cand, i64 j0, i64 j1)
 
 /* ---- the cell decision (shared by every pass) ---------------------------- */
 
-/* Compact form of the 2-label configurations, indexed by the octant mask of
- * the higher label. */
-typedef struct {
-    u16 crossed;
-    u8 ncomp, two_same, complex_;
-} tab2_t;
+/* The configurations of cells with at most three labels, indexed by the
+ * octants' label ranks (sum of rank(o) 3^o): TAB_ENTRY bytes each, namely
+ * crossed (2 bytes), ncomp, two_same, f1, then the copy of each face (12,
+ * NONE when uncrossed). Built once (sn_build_table) and passed to the passes. */
+#define TAB_SIZE 6561
+#define TAB_ENTRY 20
 
-static void build_tab2(tab2_t *t)
+MC_EXPORT void sn_build_table(u8 *tab)
 {
     cfg_t c;
     u16 L[8];
-    for (int m = 0; m < 256; m++) {
-        for (int o = 0; o < 8; o++)
-            L[o] = (u16)((m >> o) & 1);
+    for (int idx = 0; idx < TAB_SIZE; idx++) {
+        int x = idx;
+        for (int o = 0; o < 8; o++) {
+            L[o] = (u16)(x % 3);
+            x /= 3;
+        }
         cell_config(L, &c);
-        t[m].crossed = c.crossed;
-        t[m].ncomp = c.ncomp;
-        t[m].two_same = c.two_same;
-        t[m].complex_ = (u8)(c.ncomp > 1 || c.f1);
+        u8 *e = tab + TAB_ENTRY * idx;
+        e[0] = (u8)(c.crossed & 255);
+        e[1] = (u8)(c.crossed >> 8);
+        e[2] = c.ncomp;
+        e[3] = c.two_same;
+        e[4] = c.f1;
+        for (int f = 0; f < 12; f++)
+            e[5 + f] = (c.crossed >> f & 1) ? c.comp[c.gof[f][0]] : NONE;
     }
+}
+
+/* Table entry of a cell's labels, or NULL when it has four or more labels. */
+static inline const u8 *tab_entry(const u8 *tab, const u16 *L)
+{
+    u16 a = L[0], b = L[0], c = L[0];
+    int n = 1;
+    for (int o = 1; o < 8; o++) {
+        u16 l = L[o];
+        if (l == a || (n > 1 && l == b) || (n > 2 && l == c))
+            continue;
+        if (n == 3)
+            return NULL;
+        if (n == 1)
+            b = l;
+        else
+            c = l;
+        n++;
+    }
+    /* ranks */
+    u16 lo = a < b ? a : b, hi = a < b ? b : a, mid = 0;
+    if (n == 3) {
+        if (c < lo) {
+            mid = lo;
+            lo = c;
+        } else if (c > hi) {
+            mid = hi;
+            hi = c;
+        } else
+            mid = c;
+    }
+    int idx = 0, p = 1;
+    for (int o = 0; o < 8; o++, p *= 3)
+        idx += p * (L[o] == lo ? 0 : (L[o] == hi ? (n == 3 ? 2 : 1) : 1));
+    (void)mid;
+    return tab + TAB_ENTRY * idx;
 }
 
 /* Would the square between cell u and its +axis neighbour w give two
  * sheets the same end vertices on both sides? (cu: u's configuration.) */
-static int f2_square(const vol_t *v, i64 u0, i64 u1, i64 u2, int axis, const cfg_t *cu)
+static int f2_square(const vol_t *v, const u8 *tab, i64 u0, i64 u1, i64 u2, int axis, int u_two_same)
 {
-    if (cu->f1 || !(cu->two_same >> (2 * axis + 1) & 1))
+    if (!(u_two_same >> (2 * axis + 1) & 1))
         return 0;
-    cfg_t cw;
     u16 L[8];
     cell_labels(v, u0 + (axis == 0), u1 + (axis == 1), u2 + (axis == 2), L);
+    const u8 *te = tab_entry(tab, L);
+    if (te)
+        return !te[4] && (te[3] >> (2 * axis) & 1);
+    cfg_t cw;
     cell_config(L, &cw);
     return !cw.f1 && (cw.two_same >> (2 * axis) & 1);
 }
 
-/* Full decision for a cell from its labels: its configuration, and whether
- * it is fat (f1, or the lower cell of an f2 square). */
-static int cell_decide(const vol_t *v, i64 j0, i64 j1, i64 j2, const u16 *L, cfg_t *c)
+/* Is a cell fat: f1, or the lower cell of an f2 square? */
+static int cell_is_fat(const vol_t *v, const u8 *tab, i64 j0, i64 j1, i64 j2, int f1, int two_same)
 {
-    cell_config(L, c);
-    int fat = c->f1;
-    for (int axis = 0; axis < 3 && !fat; axis++)
-        fat = f2_square(v, j0, j1, j2, axis, c);
-    if (fat)
-        cell_fat(L, c);
-    return fat;
+    if (f1)
+        return 1;
+    for (int axis = 0; axis < 3; axis++)
+        if (f2_square(v, tab, j0, j1, j2, axis, two_same))
+            return 1;
+    return 0;
 }
 
 static inline int popcount16(unsigned x)
@@ -551,13 +595,12 @@ static void vol_init(vol_t *v, const void *data, i64 dtype, i64 n0, i64 n1, i64 
  * the length of their quarter lists, split (multi-copy) cells. Returns 0, or
  * -1 when out of memory. */
 MC_EXPORT i64 sn_classify(const void *data, i64 dtype, i64 n0, i64 n1, i64 n2, const u16 *lut, i64 lut_min,
-                          i64 lut_size, i64 j0a, i64 j0b, u8 *cellbyte, i64 *row_nv, i64 *row_nq, i64 *stats)
+                          i64 lut_size, const u8 *tab, i64 j0a, i64 j0b, u8 *cellbyte, i64 *row_nv, i64 *row_nq,
+                          i64 *stats)
 {
     vol_t v;
     vol_init(&v, data, dtype, n0, n1, n2, lut, lut_min, lut_size);
     i64 N1 = n1 + 1, N2 = n2 + 1;
-    tab2_t tab[256];
-    build_tab2(tab);
     u8 *scratch = (u8 *)calloc((size_t)(2 * (n2 + 1) + 8 * n2 + 8), 1);
     if (!scratch)
         return -1;
@@ -579,32 +622,33 @@ MC_EXPORT i64 sn_classify(const void *data, i64 dtype, i64 n0, i64 n1, i64 n2, c
             for (i64 j2 = next_nonzero(cand, 0, N2); j2 < N2; j2 = next_nonzero(cand, j2 + 1, N2)) {
                 u16 L[8];
                 cell_dense(&v, r, j2, L);
-                u16 lo = L[0], hi = L[0];
-                for (int o = 1; o < 8; o++) {
-                    if (L[o] < lo)
-                        lo = L[o];
-                    if (L[o] > hi)
-                        hi = L[o];
-                }
-                if (lo == hi)
+                u16 l0 = L[0];
+                if (L[1] == l0 && L[2] == l0 && L[3] == l0 && L[4] == l0 && L[5] == l0 && L[6] == l0 && L[7] == l0)
                     continue;
-                int two = 1, mask = 0;
-                for (int o = 0; o < 8; o++) {
-                    if (L[o] == hi)
-                        mask |= 1 << o;
-                    else if (L[o] != lo)
-                        two = 0;
-                }
                 int fat = 0, ncomp;
                 u16 crossed;
                 cfg_t c;
-                if (two && !tab[mask].two_same) {
-                    ncomp = tab[mask].ncomp;
-                    crossed = tab[mask].crossed;
+                const u8 *te = tab_entry(tab, L);
+                int f1, two_same, have = 0;
+                if (te) {
+                    ncomp = te[2];
+                    crossed = (u16)(te[0] | (te[1] << 8));
+                    two_same = te[3];
+                    f1 = te[4];
                 } else {
-                    fat = cell_decide(&v, j0, j1, j2, L, &c);
+                    cell_config(L, &c);
+                    have = 1;
                     ncomp = c.ncomp;
                     crossed = c.crossed;
+                    two_same = c.two_same;
+                    f1 = c.f1;
+                }
+                if (f1 || two_same)
+                    fat = cell_is_fat(&v, tab, j0, j1, j2, f1, two_same);
+                if (fat) {
+                    if (!have)
+                        cell_config(L, &c);
+                    cell_fat(L, &c);
                 }
                 int nvs = fat ? 1 : ncomp;
                 cb[j2] = (u8)(nvs | ((ncomp > 1 || fat) ? 16 : 0) | (fat ? 32 : 0));
@@ -658,7 +702,8 @@ typedef struct {
     int next;
 } cache_t;
 
-static const cfg_t *cached_cfg(cache_t *cc, const vol_t *v, i64 N1, i64 N2, i64 j0, i64 j1, i64 j2)
+static const cfg_t *cached_cfg(cache_t *cc, const vol_t *v, const u8 *cellbyte, i64 N1, i64 N2, i64 j0, i64 j1,
+                               i64 j2)
 {
     i64 key = (j0 * N1 + j1) * N2 + j2;
     for (int i = 0; i < CACHE; i++)
@@ -668,19 +713,26 @@ static const cfg_t *cached_cfg(cache_t *cc, const vol_t *v, i64 N1, i64 N2, i64 
     cc->next = (cc->next + 1) % CACHE;
     u16 L[8];
     cell_labels(v, j0, j1, j2, L);
-    cell_decide(v, j0, j1, j2, L, &cc->cfg[i]);
+    cell_config(L, &cc->cfg[i]);
+    if (cellbyte[key] & 32) /* the decision was made by the classify pass */
+        cell_fat(L, &cc->cfg[i]);
     cc->key[i] = key;
     return &cc->cfg[i];
 }
 
 /* Smoothing vertex of cell (j0, j1, j2) carrying face f, given the cell's first vertex id. */
-static i64 face_vertex(cache_t *cc, const vol_t *v, const u8 *cellbyte, i64 N1, i64 N2, i64 j0, i64 j1, i64 j2,
-                       i64 base, int f)
+static i64 face_vertex(cache_t *cc, const vol_t *v, const u8 *tab, const u8 *cellbyte, i64 N1, i64 N2, i64 j0,
+                       i64 j1, i64 j2, i64 base, int f)
 {
     u8 b = cellbyte[(j0 * N1 + j1) * N2 + j2];
     if (!(b & 16) || (b & 32))
         return base;
-    const cfg_t *c = cached_cfg(cc, v, N1, N2, j0, j1, j2);
+    u16 L[8];
+    cell_labels(v, j0, j1, j2, L);
+    const u8 *te = tab_entry(tab, L);
+    if (te)
+        return base + te[5 + f];
+    const cfg_t *c = cached_cfg(cc, v, cellbyte, N1, N2, j0, j1, j2);
     return base + c->comp[c->gof[f][0]];
 }
 
@@ -695,8 +747,8 @@ static i64 face_vertex(cache_t *cc, const vol_t *v, const u8 *cellbyte, i64 N1, 
  * fat_qoff). fat_base[4 j0 ..] = first fat index, first extra vertex, first
  * quarter-list slot, first extra triangle of layer j0. */
 MC_EXPORT i64 sn_emit(const void *data, i64 dtype, i64 n0, i64 n1, i64 n2, const u16 *lut, i64 lut_min,
-                      i64 lut_size, i64 j0a, i64 j0b, const u8 *cellbyte, const i64 *row_vbase, const i64 *row_qbase,
-                      const i64 *fat_base, i64 nv_smooth, double *pos, int32_t *vcell, u8 *vflag, int32_t *quad,
+                      i64 lut_size, const u8 *tab, i64 j0a, i64 j0b, const u8 *cellbyte, const i64 *row_vbase, const i64 *row_qbase,
+                      const i64 *fat_base, i64 nv_smooth, float *pos, int32_t *vcell, u8 *vflag, int32_t *quad,
                       u16 *qlab, u8 *qflag, i64 *fat_cell, i64 *fat_v, int32_t *fat_gof, int32_t *tv_anchor,
                       int32_t *tv_toward, double *tv_off, i64 *fat_qoff, int32_t *fat_q, i64 *fat_x)
 {
@@ -757,16 +809,27 @@ MC_EXPORT i64 sn_emit(const void *data, i64 dtype, i64 n0, i64 n1, i64 n2, const
                 double cx = (double)j0 - 0.5, cy = (double)j1 - 0.5, cz = (double)j2 - 0.5;
                 int nvs = b & 15;
                 const cfg_t *c = NULL;
-                if (b & 16)
-                    c = cached_cfg(cc, &v, N1, N2, j0, j1, j2);
+                u8 fcomp[12];
+                if (b & 32)
+                    c = cached_cfg(cc, &v, cellbyte, N1, N2, j0, j1, j2);
+                else if (b & 16) {
+                    const u8 *te = tab_entry(tab, L);
+                    if (te)
+                        memcpy(fcomp, te + 5, 12);
+                    else {
+                        const cfg_t *cg = cached_cfg(cc, &v, cellbyte, N1, N2, j0, j1, j2);
+                        for (int f = 0; f < 12; f++)
+                            fcomp[f] = (cg->crossed >> f & 1) ? cg->comp[cg->gof[f][0]] : NONE;
+                    }
+                }
                 for (int k = 0; k < nvs; k++) {
                     double px = cx, py = cy, pz = cz;
-                    if (c && !(b & 32)) {
+                    if ((b & 16) && !(b & 32)) {
                         /* a copy: nudged toward the crossing points of its own faces */
                         double sx = 0, sy = 0, sz = 0;
                         int n = 0;
                         for (int f = 0; f < 12; f++) {
-                            if (!(c->crossed >> f & 1) || c->comp[c->gof[f][0]] != k)
+                            if (fcomp[f] != k)
                                 continue;
                             int o0 = FACE_O0[f], o1 = FACE_O1[f];
                             sx += 0.5 * ((o0 & 1) + (o1 & 1)) - 0.5;
@@ -778,9 +841,9 @@ MC_EXPORT i64 sn_emit(const void *data, i64 dtype, i64 n0, i64 n1, i64 n2, const
                         py += NUDGE * sy / n;
                         pz += NUDGE * sz / n;
                     }
-                    pos[3 * (vid + k)] = px;
-                    pos[3 * (vid + k) + 1] = py;
-                    pos[3 * (vid + k) + 2] = pz;
+                    pos[3 * (vid + k)] = (float)px;
+                    pos[3 * (vid + k) + 1] = (float)py;
+                    pos[3 * (vid + k) + 2] = (float)pz;
                     vcell[3 * (vid + k)] = (int32_t)(j0 - 1);
                     vcell[3 * (vid + k) + 1] = (int32_t)(j1 - 1);
                     vcell[3 * (vid + k) + 2] = (int32_t)(j2 - 1);
@@ -810,7 +873,7 @@ MC_EXPORT i64 sn_emit(const void *data, i64 dtype, i64 n0, i64 n1, i64 n2, const
                         int f = c->gface[x][0];
                         int f2 = (FACE_HB[f] >> 1) == ax ? (f ^ 1) : (f ^ 2);
                         i64 wb = cell_vbase(cellbyte, row_vbase, N1, N2, w0, w1, w2);
-                        tv_toward[kt + x] = (int32_t)face_vertex(cc, &v, cellbyte, N1, N2, w0, w1, w2, wb, f2);
+                        tv_toward[kt + x] = (int32_t)face_vertex(cc, &v, tab, cellbyte, N1, N2, w0, w1, w2, wb, f2);
                         double *o = tv_off + 3 * (kt + x);
                         o[ax] = 0; /* keep only the sideways offset of a split half-axis */
                     }
@@ -843,7 +906,7 @@ MC_EXPORT i64 sn_emit(const void *data, i64 dtype, i64 n0, i64 n1, i64 n2, const
                         u8 bb = rb[r][k2];
                         if (bb & 32)
                             fl |= (u8)(1u << i);
-                        quad[4 * qid + i] = (int32_t)face_vertex(cc, &v, cellbyte, N1, N2, k0, k1, k2, base,
+                        quad[4 * qid + i] = (int32_t)face_vertex(cc, &v, tab, cellbyte, N1, N2, k0, k1, k2, base,
                                                                  QUAD_FACE[a][i]);
                     }
                     qlab[2 * qid] = L[0];
@@ -884,10 +947,12 @@ static inline uint32_t pair_key(u16 a, u16 b) { return a < b ? ((uint32_t)a << 1
 /* Smoothing stencil of vertices [v0, v1): a vertex on one interface averages
  * all its neighbours; a junction vertex (quads of several label pairs) only
  * the neighbours along junction edges (edges whose quads have several label
- * pairs), when it has exactly two; otherwise it stays. With nb == NULL the
- * stencil sizes go to count[v]; else the neighbours to nb[sstart[v]..]. */
-static void stencil(const int32_t *quad, const u16 *qlab, const i64 *start, const int32_t *inc, i64 v0, i64 v1,
-                    i64 *count, const i64 *sstart, int32_t *nb, u8 *vflag)
+ * pairs), when it has exactly two; otherwise it stays. The neighbours go to
+ * nb[start[v] ..] (room for one per incident quad: exactly what a manifold
+ * fan has; a fat cell's centre, whose quads do not form one fan, keeps the
+ * first ones), their number to count[v]; junction vertices get bit 4 in vflag. */
+MC_EXPORT void sn_stencil(const int32_t *quad, const u16 *qlab, const i64 *start, const int32_t *inc, i64 v0, i64 v1,
+                          u8 *count, int32_t *nb, u8 *vflag)
 {
     for (i64 v = v0; v < v1; v++) {
         int32_t un[64];
@@ -921,41 +986,24 @@ static void stencil(const int32_t *quad, const u16 *qlab, const i64 *start, cons
                 }
             }
         }
-        int n = 0;
+        int32_t *o = nb + start[v];
+        int n = 0, cap = (int)(start[v + 1] - start[v]);
         if (!junction) {
-            n = nu;
-            if (nb)
-                for (int j = 0; j < nu; j++)
-                    nb[sstart[v] + j] = un[j];
+            for (int j = 0; j < nu && n < cap; j++)
+                o[n++] = un[j];
         } else {
             for (int j = 0; j < nu; j++)
-                n += ujunc[j];
-            if (n != 2)
+                if (ujunc[j] && n < 2)
+                    o[n++] = un[j];
+            int nj = 0;
+            for (int j = 0; j < nu; j++)
+                nj += ujunc[j];
+            if (nj != 2)
                 n = 0;
-            else if (nb) {
-                int k = 0;
-                for (int j = 0; j < nu; j++)
-                    if (ujunc[j])
-                        nb[sstart[v] + k++] = un[j];
-            }
-        }
-        if (!nb)
-            count[v] = n;
-        if (vflag && junction)
             vflag[v] |= 4;
+        }
+        count[v] = (u8)n;
     }
-}
-
-MC_EXPORT void sn_stencil_count(const int32_t *quad, const u16 *qlab, const i64 *start, const int32_t *inc, i64 v0,
-                                i64 v1, i64 *count, u8 *vflag)
-{
-    stencil(quad, qlab, start, inc, v0, v1, count, NULL, NULL, vflag);
-}
-
-MC_EXPORT void sn_stencil_fill(const int32_t *quad, const u16 *qlab, const i64 *start, const int32_t *inc, i64 v0,
-                               i64 v1, const i64 *sstart, int32_t *nb)
-{
-    stencil(quad, qlab, start, inc, v0, v1, NULL, sstart, nb, NULL);
 }
 
 /* ---- pass D: one smoothing pass ---------------------------------------- */
@@ -969,34 +1017,57 @@ MC_EXPORT void sn_stencil_fill(const int32_t *quad, const u16 *qlab, const i64 *
 /* xout[v] = xin[v] + w (mean of its stencil - xin[v]), kept inside the box
  * [cell, cell + 1] of its cell (index space; a fat centre: FAT_BOX about the
  * cell's centre), for v in [v0, v1). */
-MC_EXPORT void sn_smooth_pass(const double *xin, double *xout, const i64 *sstart, const int32_t *nb,
-                              const int32_t *vcell, const u8 *vflag, double w, double box, i64 v0, i64 v1)
+MC_EXPORT void sn_smooth_pass(const float *restrict xin, float *restrict xout, const i64 *restrict start,
+                              const u8 *restrict count, const int32_t *restrict nb, const int32_t *restrict vcell,
+                              const u8 *restrict vflag, double w, double box, i64 v0, i64 v1)
 {
+    const float wf = (float)w;
+    /* box half-width by flag: plain, fat centre, copy, fat+junction, junction, ... */
+    float halfw[8];
+    for (int f = 0; f < 8; f++)
+        halfw[f] = (float)((f & 3) == 1 ? FAT_BOX : ((f & 6) ? JBOX : box));
     for (i64 v = v0; v < v1; v++) {
-        i64 s = sstart[v], e = sstart[v + 1];
-        const double *x = xin + 3 * v;
-        double *o = xout + 3 * v;
-        if (s == e) {
-            o[0] = x[0];
-            o[1] = x[1];
-            o[2] = x[2];
+        const int n = count[v];
+        const float *x = xin + 3 * v;
+        float *o = xout + 3 * v;
+        float x0 = x[0], x1 = x[1], x2 = x[2];
+        if (!n) {
+            o[0] = x0;
+            o[1] = x1;
+            o[2] = x2;
             continue;
         }
-        double m[3] = {0, 0, 0};
-        for (i64 k = s; k < e; k++) {
-            const double *y = xin + 3 * (i64)nb[k];
-            m[0] += y[0];
-            m[1] += y[1];
-            m[2] += y[2];
+        const int32_t *k = nb + start[v];
+        float m0, m1, m2;
+        if (n == 4) { /* the usual fan */
+            const float *a = xin + 3 * (i64)k[0], *b = xin + 3 * (i64)k[1], *c = xin + 3 * (i64)k[2],
+                        *d = xin + 3 * (i64)k[3];
+            m0 = (a[0] + b[0]) + (c[0] + d[0]);
+            m1 = (a[1] + b[1]) + (c[1] + d[1]);
+            m2 = (a[2] + b[2]) + (c[2] + d[2]);
+        } else {
+            m0 = m1 = m2 = 0;
+            for (int j = 0; j < n; j++) {
+                const float *y = xin + 3 * (i64)k[j];
+                m0 += y[0];
+                m1 += y[1];
+                m2 += y[2];
+            }
         }
-        double inv = 1.0 / (double)(e - s), half = (vflag[v] & 3) == 1 ? FAT_BOX : (vflag[v] & 6 ? JBOX : box);
-        for (int d = 0; d < 3; d++) {
-            double p = x[d] + w * (m[d] * inv - x[d]);
-            double lo = (double)vcell[3 * v + d] + 0.5 - half, hi = lo + 2 * half;
-            o[d] = p < lo ? lo : (p > hi ? hi : p);
-        }
+        const float t = wf / (float)n, half = halfw[vflag[v] & 7];
+        const int32_t *c = vcell + 3 * v;
+        float p0 = x0 + (t * m0 - wf * x0), p1 = x1 + (t * m1 - wf * x1), p2 = x2 + (t * m2 - wf * x2);
+        float c0 = (float)c[0] + 0.5f, c1 = (float)c[1] + 0.5f, c2 = (float)c[2] + 0.5f;
+        float l0 = c0 - half, l1 = c1 - half, l2 = c2 - half, h0 = c0 + half, h1 = c1 + half, h2 = c2 + half;
+        p0 = p0 < l0 ? l0 : p0;
+        p1 = p1 < l1 ? l1 : p1;
+        p2 = p2 < l2 ? l2 : p2;
+        o[0] = p0 > h0 ? h0 : p0;
+        o[1] = p1 > h1 ? h1 : p1;
+        o[2] = p2 > h2 ? h2 : p2;
     }
 }
+
 
 /* ---- world transform, extra vertices ----------------------------------- */
 
@@ -1008,10 +1079,10 @@ static inline double dist2(const double *V, i64 a, i64 b)
 
 
 /* X[v] = M x[v] + t for v in [v0, v1) (index space to world). */
-MC_EXPORT void sn_transform(const double *x, double *X, const double *M, const double *t, i64 v0, i64 v1)
+MC_EXPORT void sn_transform(const float *x, double *X, const double *M, const double *t, i64 v0, i64 v1)
 {
     for (i64 v = v0; v < v1; v++) {
-        const double *p = x + 3 * v;
+        const float *p = x + 3 * v;
         double *o = X + 3 * v;
         for (int d = 0; d < 3; d++)
             o[d] = M[3 * d] * p[0] + M[3 * d + 1] * p[1] + M[3 * d + 2] * p[2] + t[d];
@@ -1168,9 +1239,9 @@ MC_EXPORT void sn_quarters(const int32_t *fat_gof, const i64 *fat_x, const i64 *
 
 /* ---- volume correction ------------------------------------------------ */
 
-/* Per label: six times the signed volume and twice the area of its
- * triangles [t0, t1) (front label counts a triangle as is, back label
- * reversed), coordinates taken relative to o. out: (nlab, 2), added to. */
+/* Per label: six times the signed volume of its triangles [t0, t1) (the
+ * front label counts a triangle as is, the back label reversed),
+ * coordinates taken relative to o. out: nlab + 1 entries, added to. */
 MC_EXPORT void sn_label_volumes(const double *V, const int32_t *tri, const u16 *tlab, const double *o, i64 t0, i64 t1,
                                 double *out)
 {
@@ -1180,14 +1251,24 @@ MC_EXPORT void sn_label_volumes(const double *V, const int32_t *tri, const u16 *
         double bx = b[0] - o[0], by = b[1] - o[1], bz = b[2] - o[2];
         double cx = c[0] - o[0], cy = c[1] - o[1], cz = c[2] - o[2];
         double v6 = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx);
-        double ux = bx - ax, uy = by - ay, uz = bz - az, wx = cx - ax, wy = cy - ay, wz = cz - az;
-        double nx = uy * wz - uz * wy, ny = uz * wx - ux * wz, nz = ux * wy - uy * wx;
-        double a2 = sqrt(nx * nx + ny * ny + nz * nz);
-        u16 f = tlab[2 * t], k = tlab[2 * t + 1];
-        out[2 * f] += v6;
-        out[2 * f + 1] += a2;
-        out[2 * k] -= v6;
-        out[2 * k + 1] += a2;
+        out[tlab[2 * t]] += v6;
+        out[tlab[2 * t + 1]] -= v6;
+    }
+}
+
+/* N[q] = the vector area of quads [q0, q1) (half the cross product of
+ * their diagonals), pointing from front to back. */
+MC_EXPORT void sn_quad_areas(const double *X, const int32_t *quad, i64 q0, i64 q1, double *N)
+{
+    for (i64 q = q0; q < q1; q++) {
+        const int32_t *c = quad + 4 * q;
+        const double *p0 = X + 3 * (i64)c[0], *p1 = X + 3 * (i64)c[1], *p2 = X + 3 * (i64)c[2],
+                     *p3 = X + 3 * (i64)c[3];
+        double ux = p2[0] - p0[0], uy = p2[1] - p0[1], uz = p2[2] - p0[2];
+        double wx = p3[0] - p1[0], wy = p3[1] - p1[1], wz = p3[2] - p1[2];
+        N[3 * q] = 0.5 * (uy * wz - uz * wy);
+        N[3 * q + 1] = 0.5 * (uz * wx - ux * wz);
+        N[3 * q + 2] = 0.5 * (ux * wy - uy * wx);
     }
 }
 
@@ -1195,33 +1276,22 @@ MC_EXPORT void sn_label_volumes(const double *V, const int32_t *tri, const u16 *
  * (N_q: the quad's vector area, pointing from front to back), v in [v0, v1):
  * a label-pair offset along the surface normal that keeps every shared
  * vertex shared. Vertices of split and fat cells stay (vflag). */
-MC_EXPORT void sn_offset(const double *X, double *Xout, const int32_t *quad, const u16 *qlab, const i64 *start,
+MC_EXPORT void sn_offset(const double *X, double *Xout, const double *N, const u16 *qlab, const i64 *start,
                          const int32_t *inc, const u8 *vflag, const double *dl, i64 v0, i64 v1)
 {
     for (i64 v = v0; v < v1; v++) {
         double s[3] = {0, 0, 0}, wsum = 0;
-        if (vflag[v] & 3) { /* split and fat cells keep their sheets apart: not moved */
-            Xout[3 * v] = X[3 * v];
-            Xout[3 * v + 1] = X[3 * v + 1];
-            Xout[3 * v + 2] = X[3 * v + 2];
-            continue;
-        }
-        for (i64 e = start[v]; e < start[v + 1]; e++) {
-            i64 q = inc[e] >> 2;
-            const int32_t *c = quad + 4 * q;
-            const double *p0 = X + 3 * (i64)c[0], *p1 = X + 3 * (i64)c[1], *p2 = X + 3 * (i64)c[2],
-                         *p3 = X + 3 * (i64)c[3];
-            double ux = p2[0] - p0[0], uy = p2[1] - p0[1], uz = p2[2] - p0[2];
-            double wx = p3[0] - p1[0], wy = p3[1] - p1[1], wz = p3[2] - p1[2];
-            double nx = 0.5 * (uy * wz - uz * wy), ny = 0.5 * (uz * wx - ux * wz), nz = 0.5 * (ux * wy - uy * wx);
-            double a = sqrt(nx * nx + ny * ny + nz * nz);
-            if (a <= 0)
-                continue;
-            double d = dl[qlab[2 * q]] - dl[qlab[2 * q + 1]];
-            s[0] += d * nx;
-            s[1] += d * ny;
-            s[2] += d * nz;
-            wsum += a;
+        if (!(vflag[v] & 3)) { /* split and fat cells keep their sheets apart: not moved */
+            for (i64 e = start[v]; e < start[v + 1]; e++) {
+                i64 q = inc[e] >> 2;
+                const double *n = N + 3 * q;
+                double a = sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]);
+                double d = dl[qlab[2 * q]] - dl[qlab[2 * q + 1]];
+                s[0] += d * n[0];
+                s[1] += d * n[1];
+                s[2] += d * n[2];
+                wsum += a;
+            }
         }
         for (int k = 0; k < 3; k++)
             Xout[3 * v + k] = X[3 * v + k] + (wsum > 0 ? s[k] / wsum : 0.0);
@@ -1236,7 +1306,7 @@ MC_EXPORT void sn_offset(const double *X, double *Xout, const int32_t *quad, con
  * vertices that do not move (vflag) are left out. Entries go to
  * (key[i] = M * (nlab + 1) + L with M <= L, val[i]), at most cap of them;
  * returns their number, or -1 when cap is too small. */
-MC_EXPORT i64 sn_volume_matrix(const double *X, const int32_t *quad, const u16 *qlab, const i64 *start,
+MC_EXPORT i64 sn_volume_matrix(const double *Nq, const u16 *qlab, const i64 *start,
                                const int32_t *inc, const u8 *vflag, i64 nlab, i64 v0, i64 v1, i64 *key, double *val,
                                i64 cap)
 {
@@ -1258,12 +1328,7 @@ MC_EXPORT i64 sn_volume_matrix(const double *X, const int32_t *quad, const u16 *
         int nl = 0;
         for (i64 e = start[v]; e < start[v + 1]; e++) {
             i64 q = inc[e] >> 2;
-            const int32_t *c = quad + 4 * q;
-            const double *p0 = X + 3 * (i64)c[0], *p1 = X + 3 * (i64)c[1], *p2 = X + 3 * (i64)c[2],
-                         *p3 = X + 3 * (i64)c[3];
-            double ux = p2[0] - p0[0], uy = p2[1] - p0[1], uz = p2[2] - p0[2];
-            double wx = p3[0] - p1[0], wy = p3[1] - p1[1], wz = p3[2] - p1[2];
-            double N[3] = {0.5 * (uy * wz - uz * wy), 0.5 * (uz * wx - ux * wz), 0.5 * (ux * wy - uy * wx)};
+            const double *N = Nq + 3 * q;
             W += sqrt(N[0] * N[0] + N[1] * N[1] + N[2] * N[2]);
             for (int side = 0; side < 2; side++) {
                 u16 l = qlab[2 * q + side];
@@ -1367,13 +1432,31 @@ MC_EXPORT i64 sn_label_mesh(const double *V, const int32_t *tri, const i64 *entr
 }
 
 /* Histogram of a volume's values (offset by vmin) over elements [a, b),
- * added to counts (nbin entries; values outside are not counted). */
-MC_EXPORT void sn_histogram(const void *data, i64 dtype, i64 vmin, i64 nbin, i64 a, i64 b, i64 *counts)
+ * added to counts (nbin entries; values outside are not counted). Small
+ * ranges count into four interleaved sub-histograms (no store-to-load
+ * stall on runs of one value, which is what label maps are). */
+MC_EXPORT i64 sn_histogram(const void *data, i64 dtype, i64 vmin, i64 nbin, i64 a, i64 b, i64 *counts)
 {
+    i64 *sub = nbin <= 65536 ? (i64 *)calloc((size_t)(4 * nbin), sizeof(i64)) : NULL;
 #define HIST(T)                                                                                                        \
     do {                                                                                                               \
         const T *p = (const T *)data;                                                                                  \
-        for (i64 i = a; i < b; i++) {                                                                                  \
+        i64 i = a;                                                                                                     \
+        if (sub) {                                                                                                     \
+            for (; i + 4 <= b; i += 4) {                                                                               \
+                i64 k0 = (i64)p[i] - vmin, k1 = (i64)p[i + 1] - vmin, k2 = (i64)p[i + 2] - vmin,                       \
+                    k3 = (i64)p[i + 3] - vmin;                                                                         \
+                if (k0 >= 0 && k0 < nbin)                                                                              \
+                    sub[k0]++;                                                                                         \
+                if (k1 >= 0 && k1 < nbin)                                                                              \
+                    sub[nbin + k1]++;                                                                                  \
+                if (k2 >= 0 && k2 < nbin)                                                                              \
+                    sub[2 * nbin + k2]++;                                                                              \
+                if (k3 >= 0 && k3 < nbin)                                                                              \
+                    sub[3 * nbin + k3]++;                                                                              \
+            }                                                                                                          \
+        }                                                                                                              \
+        for (; i < b; i++) {                                                                                           \
             i64 k = (i64)p[i] - vmin;                                                                                  \
             if (k >= 0 && k < nbin)                                                                                    \
                 counts[k]++;                                                                                           \
@@ -1389,6 +1472,12 @@ MC_EXPORT void sn_histogram(const void *data, i64 dtype, i64 vmin, i64 nbin, i64
     default: HIST(int64_t); break;
     }
 #undef HIST
+    if (sub) {
+        for (i64 k = 0; k < nbin; k++)
+            counts[k] += sub[k] + sub[nbin + k] + sub[2 * nbin + k] + sub[3 * nbin + k];
+        free(sub);
+    }
+    return 0;
 }
 
 /* Smallest and largest value over elements [a, b) into out[0], out[1]. */

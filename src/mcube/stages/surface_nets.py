@@ -55,14 +55,15 @@ from ..model import Mesh, Volume
 from ..native import F64, I32, I64, U8, f64, i64, kernel, parallel
 
 U16 = ndpointer(dtype=np.uint16, flags="C_CONTIGUOUS")
+F32 = ndpointer(dtype=np.float32, flags="C_CONTIGUOUS")
 PTR = ctypes.c_void_p
 
 #: Default lambda|mu pairs (the same filter and default as mcube.stages.smooth).
-DEFAULT_ITERATIONS = 10
-DEFAULT_RELAXATION = 0.5
+DEFAULT_ITERATIONS = 8
+DEFAULT_RELAXATION = 0.63
 DEFAULT_PASS_BAND = 0.1
 #: Volume correction stops when every label is within this relative error.
-VOLUME_RTOL = 1e-4
+VOLUME_RTOL = 5e-3
 VOLUME_STEPS = 3
 #: Labels smaller than this (voxels) are not offset: specks that smoothing shrinks stay so.
 MIN_MATCHED_VOXELS = 64
@@ -76,23 +77,24 @@ BOX = 0.5
 _DTYPES = {np.dtype(np.uint8): 0, np.dtype(np.int8): 1, np.dtype(np.uint16): 2, np.dtype(np.int16): 3,
            np.dtype(np.uint32): 4, np.dtype(np.int32): 5, np.dtype(np.int64): 6}
 
-_classify = kernel("sn_classify", [PTR, i64, i64, i64, i64, U16, i64, i64, i64, i64, U8, I64, I64, I64], i64)
-_emit = kernel("sn_emit", [PTR, i64, i64, i64, i64, U16, i64, i64, i64, i64, U8, I64, I64, I64, i64,
-                           F64, I32, U8, I32, U16, U8, I64, I64, I32, I32, I32, F64, I64, I32, I64], i64)
+_classify = kernel("sn_classify", [PTR, i64, i64, i64, i64, U16, i64, i64, U8, i64, i64, U8, I64, I64, I64], i64)
+_build_table = kernel("sn_build_table", [U8])
+_emit = kernel("sn_emit", [PTR, i64, i64, i64, i64, U16, i64, i64, U8, i64, i64, U8, I64, I64, I64, i64,
+                           F32, I32, U8, I32, U16, U8, I64, I64, I32, I32, I32, F64, I64, I32, I64], i64)
 _incidence = kernel("sn_incidence", [I32, i64, i64, I64, I32])
-_stencil_count = kernel("sn_stencil_count", [I32, U16, I64, I32, i64, i64, I64, U8])
-_stencil_fill = kernel("sn_stencil_fill", [I32, U16, I64, I32, i64, i64, I64, I32])
-_smooth_pass = kernel("sn_smooth_pass", [F64, F64, I64, I32, I32, U8, f64, f64, i64, i64])
-_transform = kernel("sn_transform", [F64, F64, F64, F64, i64, i64])
+_stencil = kernel("sn_stencil", [I32, U16, I64, I32, i64, i64, U8, I32, U8])
+_smooth_pass = kernel("sn_smooth_pass", [F32, F32, I64, U8, I32, I32, U8, f64, f64, i64, i64])
+_transform = kernel("sn_transform", [F32, F64, F64, F64, i64, i64])
+_quad_areas = kernel("sn_quad_areas", [F64, I32, i64, i64, F64])
 _place = kernel("sn_place", [F64, i64, I32, I32, F64, F64, f64, i64, i64])
 _triangulate = kernel("sn_triangulate", [F64, I32, U16, U8, i64, I64, i64, I32, I64, i64, i64, I32, U16])
 _quarters = kernel("sn_quarters", [I32, I64, I64, I32, i64, i64, i64, I32, U16])
 _label_volumes = kernel("sn_label_volumes", [F64, I32, U16, F64, i64, i64, F64])
-_volume_matrix = kernel("sn_volume_matrix", [F64, I32, U16, I64, I32, U8, i64, i64, i64, I64, F64, i64], i64)
-_offset = kernel("sn_offset", [F64, F64, I32, U16, I64, I32, U8, F64, i64, i64])
+_volume_matrix = kernel("sn_volume_matrix", [F64, U16, I64, I32, U8, i64, i64, i64, I64, F64, i64], i64)
+_offset = kernel("sn_offset", [F64, F64, F64, U16, I64, I32, U8, F64, i64, i64])
 _label_lists = kernel("sn_label_lists", [U16, i64, i64, I64, I64])
 _label_mesh = kernel("sn_label_mesh", [F64, I32, I64, i64, i64, I32, I64, F64], i64)
-_histogram = kernel("sn_histogram", [PTR, i64, i64, i64, i64, i64, I64])
+_histogram = kernel("sn_histogram", [PTR, i64, i64, i64, i64, i64, I64], i64)
 _minmax = kernel("sn_minmax", [PTR, i64, i64, i64, I64])
 
 #: Label ranges up to this size are counted with a histogram (else numpy.unique).
@@ -106,38 +108,45 @@ class LabelSurfaces:
     Attributes
     ----------
     vertices : (N, 3) float64
-        World LPS millimetres (some vertices are used by no triangle).
+        World LPS millimetres (a few are used by no triangle).
     triangles : (T, 3) int32
-        Each wound outward for ``tri_labels[:, 0]`` (its front label) and
-        used reversed by ``tri_labels[:, 1]``; label values, 0 for
-        background or an unselected label.
+        Each wound outward for its front label and used reversed by its back
+        label (:attr:`tri_labels`).
+    tri_index : (T, 2) uint16
+        Front and back label of each triangle as positions in :attr:`labels`
+        plus one (0: background or an unselected label).
     labels : (L,) int64
         The selected label values present, ascending.
     voxel_counts : (L,) int64
         Voxels of each label in the map.
     voxel_size_mm3 : float
     stats : dict
-        Cells with split vertices, fat cells, unresolved cells, timings.
+        Quads, fat and split cells, volume steps, timings.
     """
 
     vertices: np.ndarray
     triangles: np.ndarray
-    tri_labels: np.ndarray
+    tri_index: np.ndarray
     labels: np.ndarray
     voxel_counts: np.ndarray
     voxel_size_mm3: float
     stats: dict = field(default_factory=dict)
-    _dense: np.ndarray | None = None  # (T, 2) uint16 dense indices of tri_labels
-    _start: np.ndarray | None = None
-    _entries: np.ndarray | None = None
-    _scratch: threading.local = field(default_factory=threading.local)
+    _lists: tuple | None = field(default=None, repr=False)
+    _scratch: threading.local = field(default_factory=threading.local, repr=False)
 
-    def __post_init__(self) -> None:
-        if self._start is None:
+    @property
+    def tri_labels(self) -> np.ndarray:
+        """(T, 2) front and back label value of each triangle (0: background/unselected)."""
+        return np.concatenate([[0], self.labels]).astype(np.int64)[self.tri_index]
+
+    def _label_lists(self):
+        if self._lists is None:
             nlab = len(self.labels)
-            self._start = np.zeros(nlab + 2, np.int64)
-            self._entries = np.empty(2 * len(self.triangles), np.int64)
-            _label_lists(np.ascontiguousarray(self._dense), len(self.triangles), nlab, self._start, self._entries)
+            start = np.zeros(nlab + 2, np.int64)
+            entries = np.empty(2 * len(self.triangles), np.int64)
+            _label_lists(np.ascontiguousarray(self.tri_index), len(self.triangles), nlab, start, entries)
+            self._lists = (start, entries)
+        return self._lists
 
     def index(self, label: int) -> int:
         """Position of a label value in :attr:`labels`."""
@@ -147,22 +156,24 @@ class LabelSurfaces:
         return k
 
     def n_faces(self, label: int) -> int:
+        start, _ = self._label_lists()
         k = self.index(label) + 1
-        return int(self._start[k + 1] - self._start[k])
+        return int(start[k + 1] - start[k])
 
     def voxel_volume_mm3(self, label: int) -> float:
         return float(self.voxel_counts[self.index(label)] * self.voxel_size_mm3)
 
     def mesh(self, label: int) -> Mesh:
         """One label's closed mesh: its triangles, outward, over its own vertices."""
+        start, entries = self._label_lists()
         k = self.index(label) + 1
-        e0, e1 = int(self._start[k]), int(self._start[k + 1])
+        e0, e1 = int(start[k]), int(start[k + 1])
         scratch = getattr(self._scratch, "map", None)
         if scratch is None or len(scratch) != len(self.vertices):
             scratch = self._scratch.map = np.full(len(self.vertices), -1, np.int32)
         faces = np.empty((e1 - e0, 3), np.int64)
         verts = np.empty((min(len(self.vertices), 3 * (e1 - e0)), 3), np.float64)
-        n = _label_mesh(self.vertices, self.triangles, self._entries, e0, e1, scratch, faces, verts)
+        n = _label_mesh(self.vertices, self.triangles, entries, e0, e1, scratch, faces, verts)
         return Mesh(verts[:n].copy(), faces, label=int(label))
 
     def meshes(self) -> list[Mesh]:
@@ -170,14 +181,15 @@ class LabelSurfaces:
 
     def volumes_mm3(self) -> np.ndarray:
         """Signed mesh volume of every label (one pass over the shared triangles)."""
-        return _volumes(self.vertices, self.triangles, self._dense, len(self.labels))[0][1:]
+        return _volumes(self.vertices, self.triangles, self.tri_index, len(self.labels))[1:]
 
     def face_labels(self, label: int) -> np.ndarray:
-        """Per face of :meth:`mesh`: the label on the other side (0: background/unselected)."""
+        """Per face of :meth:`mesh`: the label value on the other side (0: background/unselected)."""
+        start, entries = self._label_lists()
         k = self.index(label) + 1
-        ent = self._entries[self._start[k]:self._start[k + 1]]
+        ent = entries[start[k]:start[k + 1]]
         t, rev = ent >> 1, ent & 1
-        return self.tri_labels[t, 1 - rev]
+        return np.concatenate([[0], self.labels]).astype(np.int64)[self.tri_index[t, 1 - rev]]
 
 
 # ---------------------------------------------------------------------------
@@ -244,22 +256,41 @@ def _mm(ptr, code, a, b):
 # The engine
 # ---------------------------------------------------------------------------
 
-def _volumes(V, T, dense, nlab):
-    """Per dense label (0 = other): signed volume and area of its triangles."""
-    o = V.mean(axis=0) if len(V) else np.zeros(3)
+def _volumes(V, T, dense, nlab, o=None):
+    """Per dense label (0 = other): signed volume of its triangles, triple
+    products taken about o (default: a vertex; near the mesh keeps digits)."""
+    if o is None:
+        o = V[len(V) // 2] if len(V) else np.zeros(3)
+    o = np.ascontiguousarray(o, dtype=np.float64)
 
     def part(a, b):
-        out = np.zeros((nlab + 1, 2))
+        out = np.zeros(nlab + 1)
         _label_volumes(V, T, dense, o, a, b, out)
         return out
 
     acc = sum(parallel(part, len(T), min_items=1 << 16))
     if isinstance(acc, int):
-        acc = np.zeros((nlab + 1, 2))
-    return acc[:, 0] / 6.0, acc[:, 1] / 2.0
+        acc = np.zeros(nlab + 1)
+    return acc / 6.0
 
 
-def _volume_matrix_of(V, quad, qlab, start, inc, vflag, nvs, nlab):
+#: Up to this many labels the volume system is a dense matrix (else scipy.sparse).
+_DENSE_MAX = 2048
+
+_TABLE: np.ndarray | None = None
+
+
+def _cell_table() -> np.ndarray:
+    """The configurations of every cell with at most three labels (sn_build_table), built once."""
+    global _TABLE
+    if _TABLE is None:
+        t = np.empty(6561 * 20, np.uint8)
+        _build_table(t)
+        _TABLE = t
+    return _TABLE
+
+
+def _volume_matrix_of(N, qlab, start, inc, vflag, nvs, nlab):
     """The sparse (nlab+1)^2 matrix K of sn_volume_matrix (dV = K d), symmetric."""
     from scipy.sparse import coo_matrix
 
@@ -268,7 +299,7 @@ def _volume_matrix_of(V, quad, qlab, start, inc, vflag, nvs, nlab):
         while True:
             key = np.empty(cap, np.int64)
             val = np.empty(cap, np.float64)
-            n = _volume_matrix(V, quad, qlab, start, inc, vflag, nlab, a, b, key, val, cap)
+            n = _volume_matrix(N, qlab, start, inc, vflag, nlab, a, b, key, val, cap)
             if n == -2:
                 raise MemoryError("surface nets: out of memory")
             if n >= 0:
@@ -283,35 +314,76 @@ def _volume_matrix_of(V, quad, qlab, start, inc, vflag, nvs, nlab):
     rows = np.concatenate([m, l[off]])
     cols = np.concatenate([l, m[off]])
     vals = np.concatenate([val, val[off]])
+    if nlab + 1 <= _DENSE_MAX:
+        K = np.bincount(rows * (nlab + 1) + cols, weights=vals, minlength=(nlab + 1) ** 2)
+        return K.reshape(nlab + 1, nlab + 1)
+    from scipy.sparse import coo_matrix
+
     return coo_matrix((vals, (rows, cols)), shape=(nlab + 1, nlab + 1)).tocsr()
+
+
+def _solve_spd(K, b, rtol=1e-10, maxiter=None):
+    """x with K x = b for a small symmetric positive (semi)definite sparse K:
+    conjugate gradients with a Jacobi preconditioner, in plain numpy (a dense
+    or BLAS-backed solve leaves BLAS threads spinning on the CPU afterwards)."""
+    diag = np.diagonal(K) if isinstance(K, np.ndarray) else K.diagonal()
+    inv = np.where(diag > 0, 1.0 / np.where(diag > 0, diag, 1.0), 0.0)
+    x = np.zeros_like(b)
+    r = b.copy()
+    z = inv * r
+    p = z.copy()
+    rz = float(r @ z)
+    stop = rtol * float(np.sqrt(b @ b))
+    for _ in range(maxiter or 4 * len(b) + 10):
+        if np.sqrt(float(r @ r)) <= stop:
+            break
+        q = K @ p
+        pq = float(p @ q)
+        if pq <= 0:
+            break
+        alpha = rz / pq
+        x += alpha * p
+        r -= alpha * q
+        z = inv * r
+        rz, rz_old = float(r @ z), rz
+        p = z + (rz / rz_old) * p
+    return x
 
 
 def _match_volumes(V, T, tl, quad, qlab, start, inc, vflag, nvs, nlab, target, counts, sign, dmax, place):
     """Offsets per label (Newton steps on the linear map K) until each label
     of at least MIN_MATCHED_VOXELS voxels has its voxel volume."""
-    from scipy.sparse import diags
-    from scipy.sparse.linalg import spsolve
-
     active = np.flatnonzero(counts >= MIN_MATCHED_VOXELS) + 1
     if not len(active):
         return V, 0
-    K = _volume_matrix_of(V, quad, qlab, start, inc, vflag, nvs, nlab)[active][:, active]
-    K = (K + diags(np.full(len(active), 1e-12 * max(float(K.diagonal().max()), 1e-300)))).tocsc()
+    nq = len(quad)
+    N = np.empty((nq, 3))
+    parallel(lambda a, b: _quad_areas(V, quad, a, b, N), nq, min_items=1 << 16)
+    K = _volume_matrix_of(N, qlab, start, inc, vflag, nvs, nlab)
+    K = K[np.ix_(active, active)] if isinstance(K, np.ndarray) else K[active][:, active].tocsr()
+    spare = np.empty_like(V)
     steps = 0
     for steps in range(1, VOLUME_STEPS + 1):
-        vol, _ = _volumes(V, T, tl, nlab)
+        vol = _volumes(V, T, tl, nlab)
         err = (target - vol)[active]
         if np.all(np.abs(err) <= VOLUME_RTOL * target[active]):
             steps -= 1
             break
         d = np.zeros(nlab + 1)
-        d[active] = sign * np.clip(np.atleast_1d(spsolve(K, err)), -dmax, dmax)
-        Vn = np.empty_like(V)
-        parallel(lambda a, b: _offset(V, Vn, quad, qlab, start, inc, vflag, d, a, b), nvs, min_items=1 << 15)
-        Vn[nvs:] = V[nvs:]
-        V = Vn
+        d[active] = sign * np.clip(_solve_spd(K, err), -dmax, dmax)
+        if steps > 1:
+            parallel(lambda a, b: _quad_areas(V, quad, a, b, N), nq, min_items=1 << 16)
+        parallel(lambda a, b: _offset(V, spare, N, qlab, start, inc, vflag, d, a, b), nvs, min_items=1 << 15)
+        spare[nvs:] = V[nvs:]
+        V, spare = spare, V
         place(V)
     return V, steps
+
+
+def _det3(m: np.ndarray) -> float:
+    """Determinant of a 3x3 matrix (no LAPACK call: it would wake BLAS threads)."""
+    return float(m[0, 0] * (m[1, 1] * m[2, 2] - m[1, 2] * m[2, 1]) - m[0, 1] * (m[1, 0] * m[2, 2] - m[1, 2] * m[2, 0])
+                 + m[0, 2] * (m[1, 0] * m[2, 1] - m[1, 1] * m[2, 0]))
 
 
 def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = DEFAULT_ITERATIONS,
@@ -368,6 +440,7 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
     nlab = len(sel)
     stats = {"labels": nlab}
 
+    tab = _cell_table()
     # Pass A: classify every cell.
     cellbyte = np.zeros(N0 * N1 * N2, np.uint8)
     row_nv = np.zeros(N0 * N1, np.int64)
@@ -375,7 +448,7 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
     layer = np.zeros((N0, 5), np.int64)
 
     def classify(a, b):
-        if _classify(ptr, code, n0, n1, n2, lut, lut_min, lut_size, a, b, cellbyte, row_nv, row_nq, layer) < 0:
+        if _classify(ptr, code, n0, n1, n2, lut, lut_min, lut_size, tab, a, b, cellbyte, row_nv, row_nq, layer) < 0:
             raise MemoryError("surface nets: out of memory")
 
     parallel(classify, N0)
@@ -392,7 +465,7 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
     stats.update(quads=nq, fat_cells=nfat, split_cells=int(layer[:, 4].sum()))
 
     # Pass B: vertices, quads, fat cells.
-    pos = np.empty((nvs, 3), np.float64)
+    pos = np.empty((nvs, 3), np.float32)
     vcell = np.empty((nvs, 3), np.int32)
     vflag = np.empty(nvs, np.uint8)
     quad = np.empty((nq, 4), np.int32)
@@ -410,7 +483,7 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
     fb = np.ascontiguousarray(fat_base[:-1])
 
     def emit(a, b):
-        if _emit(ptr, code, n0, n1, n2, lut, lut_min, lut_size, a, b, cellbyte, row_vbase, row_qbase, fb, nvs,
+        if _emit(ptr, code, n0, n1, n2, lut, lut_min, lut_size, tab, a, b, cellbyte, row_vbase, row_qbase, fb, nvs,
                  pos, vcell, vflag, quad, qlab, qflag, fat_cell, fat_v, fat_gof, tv_anchor, tv_toward, tv_off,
                  fat_qoff, fat_q, fat_x) < 0:
             raise MemoryError("surface nets: out of memory")
@@ -424,20 +497,18 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
     inc = np.empty(4 * nq, np.int32)
     _incidence(quad, nq, nvs, start, inc)
     x = pos
+    del pos
     if not raw and smoothing_iterations > 0:
-        cnt = np.empty(nvs, np.int64)
-        parallel(lambda a, b: _stencil_count(quad, qlab, start, inc, a, b, cnt, vflag), nvs, min_items=1 << 15)
-        sstart = np.zeros(nvs + 1, np.int64)
-        np.cumsum(cnt, out=sstart[1:])
-        nb = np.empty(int(sstart[-1]), np.int32)
-        parallel(lambda a, b: _stencil_fill(quad, qlab, start, inc, a, b, sstart, nb), nvs, min_items=1 << 15)
+        scount = np.empty(nvs, np.uint8)
+        nb = np.empty(len(inc), np.int32)
+        parallel(lambda a, b: _stencil(quad, qlab, start, inc, a, b, scount, nb, vflag), nvs, min_items=1 << 15)
         mu = 1.0 / (pass_band - 1.0 / relaxation)
         y = np.empty_like(x)
-        x = x.copy()
         for w in [relaxation, mu] * int(smoothing_iterations):
-            parallel(lambda a, b: _smooth_pass(x, y, sstart, nb, vcell, vflag, w, BOX, a, b), nvs, min_items=1 << 15)
+            parallel(lambda a, b: _smooth_pass(x, y, start, scount, nb, vcell, vflag, w, BOX, a, b), nvs,
+                     min_items=1 << 15)
             x, y = y, x
-        del y, sstart, nb
+        del y, nb, scount
     t_smooth = time.perf_counter()
 
     # World coordinates.
@@ -446,7 +517,7 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
     tvec = np.ascontiguousarray(A[:3, 3])
     V = np.empty((nvs + ntv, 3), np.float64)
     parallel(lambda a, b: _transform(x, V, M, tvec, a, b), nvs, min_items=1 << 16)
-    del x, pos
+    del x
 
     def place(V):
         if ntv:
@@ -454,13 +525,13 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
 
     place(V)
     nt = 2 * nq + nxtra
-    T = np.full((nt, 3), -1, np.int32)
+    T = np.empty((nt, 3), np.int32)
     tl = np.empty((nt, 2), np.uint16)
     parallel(lambda a, b: _triangulate(V, quad, qlab, qflag, nq, fat_v, nfat, fat_gof, fat_x, a, b, T, tl), nq,
              min_items=1 << 15)
     if nfat:
         _quarters(fat_gof, fat_x, fat_qoff, fat_q, nq, 0, nfat, T, tl)
-    if np.linalg.det(M) < 0:
+    if _det3(M) < 0:
         T[:, [1, 2]] = T[:, [2, 1]]
         qflip = True
     else:
@@ -468,7 +539,7 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
 
     # Volume: offsets per label pair so that every label has its voxel volume.
     target = np.zeros(nlab + 1)
-    target[1:] = sel_counts * abs(float(np.linalg.det(A[:3, :3])))
+    target[1:] = sel_counts * abs(float(_det3(A[:3, :3])))
     sweeps = 0
     if not raw and preserve_volume and smoothing_iterations > 0 and nlab:
         V, sweeps = _match_volumes(V, T, tl, quad, qlab, start, inc, vflag, nvs, nlab, target, sel_counts,
@@ -476,6 +547,5 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
     stats.update(volume_steps=sweeps, seconds_extract=round(t_extract - t_start, 4),
                  seconds_smooth=round(t_smooth - t_extract, 4),
                  seconds_total=round(time.perf_counter() - t_start, 4))
-    labels_of = np.concatenate([[0], sel]).astype(np.int64)
-    return LabelSurfaces(V, T, labels_of[tl], sel.astype(np.int64), sel_counts.astype(np.int64),
-                         abs(float(np.linalg.det(A[:3, :3]))), stats, _dense=tl)
+    return LabelSurfaces(V, T, tl, sel.astype(np.int64), sel_counts.astype(np.int64),
+                         abs(float(_det3(A[:3, :3]))), stats)
