@@ -473,7 +473,8 @@ static inline i64 next_nonzero(const u8 *cand, i64 j0, i64 j1)
 /* The configurations of cells with at most three labels, indexed by the
  * octants' label ranks (sum of rank(o) 3^o): TAB_ENTRY bytes each, namely
  * crossed (2 bytes), ncomp, two_same, f1, then the copy of each face (12,
- * NONE when uncrossed). Built once (sn_build_table) and passed to the passes. */
+ * NONE when uncrossed). Built once
+ * (sn_build_table) and passed to the passes. */
 #define TAB_SIZE 6561
 #define TAB_ENTRY 20
 
@@ -737,7 +738,8 @@ static i64 face_vertex(cache_t *cc, const vol_t *v, const u8 *tab, const u8 *cel
 }
 
 /* For layers [j0a, j0b): initial vertex positions (index space), their cells,
- * vertex flags (1: a fat cell's centre, 2: one of a split cell's copies), the quads owned by each cell (corner
+ * vertex flags (1: a fat cell's centre, 2: one of a split cell's copies), the
+ * quads owned by each cell (corner
  * vertex ids, front/back labels, flags: bits 0-3 fat corners, bits 4-5 axis),
  * and per fat cell: its cell index and centre vertex, per face the ids of its
  * extra vertices (group at the FACE_HB side, edge midpoint, group at the
@@ -812,7 +814,7 @@ MC_EXPORT i64 sn_emit(const void *data, i64 dtype, i64 n0, i64 n1, i64 n2, const
                 u8 fcomp[12];
                 if (b & 32)
                     c = cached_cfg(cc, &v, cellbyte, N1, N2, j0, j1, j2);
-                else if (b & 16) {
+                if (!(b & 32) && (b & 16)) {
                     const u8 *te = tab_entry(tab, L);
                     if (te)
                         memcpy(fcomp, te + 5, 12);
@@ -1153,10 +1155,9 @@ MC_EXPORT void sn_triangulate(const double *V, const int32_t *quad, const u16 *q
         }
         /* A quad with cut corners: each fat corner is replaced by the edge
          * (t_in, t_out) where the octahedron meets the quad's plane, which
-         * leaves a convex polygon (unsmoothed); it is split by cutting, each
-         * time, the corner with the shortest diagonal. Every diagonal joins
-         * vertices of two different cells of this quad, which no other face
-         * joins. */
+         * leaves a convex polygon (unsmoothed), fanned from one vertex. Every
+         * diagonal joins vertices of two different cells of this quad, which
+         * no other face joins. */
         int a = (fl >> 4) & 3;
         int32_t P[8];
         i64 slot[6];
@@ -1178,30 +1179,45 @@ MC_EXPORT void sn_triangulate(const double *V, const int32_t *quad, const u16 *q
                 P[np++] = c[i];
             }
         }
-        int idx[8], m = np;
-        for (int i = 0; i < np; i++)
-            idx[i] = i;
-        for (int k = 0; k < np - 2; k++) {
-            int best = 0;
-            if (m > 3) {
-                double bd = -1;
-                for (int j = 0; j < m; j++) {
-                    double d = dist2(V, P[idx[(j + m - 1) % m]], P[idx[(j + 1) % m]]);
-                    if (bd < 0 || d < bd) {
-                        bd = d;
-                        best = j;
-                    }
-                }
+        /* fan from the vertex whose triangles all face the polygon's way
+         * and have the best worst shape (unsmoothed, every fan would do) */
+        double nrm[3] = {0, 0, 0};
+        for (int i = 0; i < np; i++) {
+            const double *u = V + 3 * (i64)P[i], *w = V + 3 * (i64)P[(i + 1) % np];
+            nrm[0] += (u[1] - w[1]) * (u[2] + w[2]);
+            nrm[1] += (u[2] - w[2]) * (u[0] + w[0]);
+            nrm[2] += (u[0] - w[0]) * (u[1] + w[1]);
+        }
+        int best = 0;
+        double bq = -1e300;
+        for (int ap = 0; ap < np; ap++) {
+            double worst = 1e300;
+            const double *a = V + 3 * (i64)P[ap];
+            for (int j = 1; j < np - 1; j++) {
+                const double *b = V + 3 * (i64)P[(ap + j) % np], *c2 = V + 3 * (i64)P[(ap + j + 1) % np];
+                double ux = b[0] - a[0], uy = b[1] - a[1], uz = b[2] - a[2];
+                double wx = c2[0] - a[0], wy = c2[1] - a[1], wz = c2[2] - a[2];
+                double cx = uy * wz - uz * wy, cy = uz * wx - ux * wz, cz = ux * wy - uy * wx;
+                double along = cx * nrm[0] + cy * nrm[1] + cz * nrm[2];
+                double l = ux * ux + uy * uy + uz * uz, l2 = wx * wx + wy * wy + wz * wz;
+                double ex = c2[0] - b[0], ey = c2[1] - b[1], ez = c2[2] - b[2], l3 = ex * ex + ey * ey + ez * ez;
+                double lm = l > l2 ? (l > l3 ? l : l3) : (l2 > l3 ? l2 : l3);
+                double q = along / (lm > 0 ? lm : 1);
+                if (q < worst)
+                    worst = q;
             }
+            if (worst > bq) {
+                bq = worst;
+                best = ap;
+            }
+        }
+        for (int k = 0, j = 1; j < np - 1; j++, k++) {
             int32_t *t = tri + 3 * slot[k];
-            t[0] = P[idx[(best + m - 1) % m]];
-            t[1] = P[idx[best]];
-            t[2] = P[idx[(best + 1) % m]];
+            t[0] = P[best];
+            t[1] = P[(best + j) % np];
+            t[2] = P[(best + j + 1) % np];
             tlab[2 * slot[k]] = fr;
             tlab[2 * slot[k] + 1] = bk;
-            for (int j = best; j < m - 1; j++)
-                idx[j] = idx[j + 1];
-            m--;
         }
     }
 }
@@ -1376,6 +1392,187 @@ MC_EXPORT i64 sn_volume_matrix(const double *Nq, const u16 *qlab, const i64 *sta
             }
     }
     free(slot);
+    return n;
+}
+
+/* ---- the guard: crossings near split and fat cells --------------------- */
+
+/* Vertex -> triangle incidence (CSR, in triangle order). */
+MC_EXPORT i64 sn_vertex_triangles(const int32_t *tri, i64 nt, i64 nv, i64 *start, int32_t *list)
+{
+    memset(start, 0, (size_t)(nv + 1) * sizeof(i64));
+    for (i64 i = 0; i < 3 * nt; i++)
+        start[tri[i] + 1]++;
+    for (i64 v = 0; v < nv; v++)
+        start[v + 1] += start[v];
+    i64 *fill = (i64 *)malloc((size_t)nv * sizeof(i64));
+    if (!fill)
+        return -1;
+    memcpy(fill, start, (size_t)nv * sizeof(i64));
+    for (i64 i = 0; i < 3 * nt; i++)
+        list[fill[tri[i]]++] = (int32_t)(i / 3);
+    free(fill);
+    return 0;
+}
+
+static inline double orient(const double *a, const double *b, const double *c, const double *d)
+{
+    double bx = b[0] - a[0], by = b[1] - a[1], bz = b[2] - a[2];
+    double cx = c[0] - a[0], cy = c[1] - a[1], cz = c[2] - a[2];
+    double dx = d[0] - a[0], dy = d[1] - a[1], dz = d[2] - a[2];
+    return bx * (cy * dz - cz * dy) + by * (cz * dx - cx * dz) + bz * (cx * dy - cy * dx);
+}
+
+/* Does segment (a, b) meet triangle (p, q, r)? (floating point, touching counts) */
+static int seg_tri(const double *a, const double *b, const double *p, const double *q, const double *r, double eps)
+{
+    double da = orient(p, q, r, a), db = orient(p, q, r, b);
+    if ((da > eps && db > eps) || (da < -eps && db < -eps))
+        return 0;
+    if (fabs(da) <= eps && fabs(db) <= eps)
+        return 0; /* coplanar: left to the exact check */
+    double s1 = orient(a, b, p, q), s2 = orient(a, b, q, r), s3 = orient(a, b, r, p);
+    return (s1 >= -eps && s2 >= -eps && s3 >= -eps) || (s1 <= eps && s2 <= eps && s3 <= eps);
+}
+
+/* Do triangles ta and tb cross (beyond the vertices they share)? Shared
+ * vertices are pulled a hair toward their triangle's centroid first. */
+static int tri_cross(const double *V, const int32_t *ta, const int32_t *tb)
+{
+    double A[3][3], B[3][3];
+    int shared = 0;
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++)
+            shared += ta[i] == tb[j];
+    if (shared >= 2)
+        return 0;
+    double ca[3] = {0, 0, 0}, cb[3] = {0, 0, 0}, ext = 0;
+    for (int i = 0; i < 3; i++)
+        for (int d = 0; d < 3; d++) {
+            A[i][d] = V[3 * (i64)ta[i] + d];
+            B[i][d] = V[3 * (i64)tb[i] + d];
+            ca[d] += A[i][d] / 3;
+            cb[d] += B[i][d] / 3;
+        }
+    for (int i = 0; i < 3; i++)
+        for (int d = 0; d < 3; d++) {
+            double x = fabs(A[i][d] - ca[d]);
+            if (x > ext)
+                ext = x;
+        }
+    if (shared)
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++)
+                if (ta[i] == tb[j])
+                    for (int d = 0; d < 3; d++) {
+                        A[i][d] += 1e-6 * (ca[d] - A[i][d]);
+                        B[j][d] += 1e-6 * (cb[d] - B[j][d]);
+                    }
+    double eps = 1e-12 * ext * ext * ext;
+    for (int i = 0; i < 3; i++) {
+        if (seg_tri(A[i], A[(i + 1) % 3], B[0], B[1], B[2], eps))
+            return 1;
+        if (seg_tri(B[i], B[(i + 1) % 3], A[0], A[1], A[2], eps))
+            return 1;
+    }
+    return 0;
+}
+
+/* Bounding box (min xyz, max xyz) and plane (normal, offset, tolerance) of a triangle. */
+static inline void tri_box_plane(const double *V, const int32_t *ta, double *box, double *pl)
+{
+    const double *a0 = V + 3 * (i64)ta[0], *a1 = V + 3 * (i64)ta[1], *a2 = V + 3 * (i64)ta[2];
+    for (int d = 0; d < 3; d++) {
+        double x0 = a0[d], x1 = a1[d], x2 = a2[d];
+        box[d] = x0 < x1 ? (x0 < x2 ? x0 : x2) : (x1 < x2 ? x1 : x2);
+        box[3 + d] = x0 > x1 ? (x0 > x2 ? x0 : x2) : (x1 > x2 ? x1 : x2);
+    }
+    double ux = a1[0] - a0[0], uy = a1[1] - a0[1], uz = a1[2] - a0[2];
+    double wx = a2[0] - a0[0], wy = a2[1] - a0[1], wz = a2[2] - a0[2];
+    double nx = uy * wz - uz * wy, ny = uz * wx - ux * wz, nz = ux * wy - uy * wx;
+    pl[0] = nx;
+    pl[1] = ny;
+    pl[2] = nz;
+    pl[3] = nx * a0[0] + ny * a0[1] + nz * a0[2];
+    pl[4] = 1e-9 * (fabs(nx) + fabs(ny) + fabs(nz)) * ((box[3] - box[0]) + (box[4] - box[1]) + (box[5] - box[2]));
+}
+
+/* Crossing triangle pairs among the triangles on each group [g0, g1) of
+ * vertices (the copies of one split cell, or the extra vertices of one fat
+ * cell; group g is gv[gs[g]..gs[g+1]]): the sheets that meet there. Writes
+ * up to cap pairs (a < b, possibly repeated) to pairs and returns their
+ * number (more than cap: call again with more room), -1 when out of memory. */
+MC_EXPORT i64 sn_guard_pairs(const double *V, const int32_t *tri, i64 nt, const i64 *vts, const int32_t *vt,
+                             const i64 *gs, const int32_t *gv, i64 g0, i64 g1, int32_t *pairs, i64 cap)
+{
+    enum { MAXL = 1024 };
+    int32_t *loc = (int32_t *)malloc(MAXL * sizeof(int32_t));
+    double(*box)[6] = malloc(MAXL * sizeof *box), (*pl)[5] = malloc(MAXL * sizeof *pl);
+    /* membership stamps: tstamp[t] == g - g0 + 1 when triangle t is listed for group g */
+    int32_t *tstamp = (int32_t *)calloc((size_t)nt, sizeof(int32_t));
+    if (!tstamp || !loc || !box || !pl) {
+        free(tstamp);
+        free(loc);
+        free(box);
+        free(pl);
+        return -1;
+    }
+    i64 n = 0;
+    for (i64 g = g0; g < g1; g++) {
+        int32_t mark = (int32_t)(g - g0 + 1);
+        int nl = 0;
+        for (i64 i = gs[g]; i < gs[g + 1]; i++)
+            for (i64 e = vts[gv[i]]; e < vts[gv[i] + 1]; e++) {
+                int32_t t = vt[e];
+                if (tstamp[t] != mark && nl < MAXL) {
+                    tstamp[t] = mark;
+                    tri_box_plane(V, tri + 3 * (i64)t, box[nl], pl[nl]);
+                    loc[nl++] = t;
+                }
+            }
+        for (int i = 0; i < nl; i++) {
+            const int32_t *ta = tri + 3 * (i64)loc[i];
+            const double *bi = box[i];
+            for (int j = i + 1; j < nl; j++) {
+                const double *bj = box[j];
+                if ((bj[0] > bi[3]) | (bj[3] < bi[0]) | (bj[1] > bi[4]) | (bj[4] < bi[1]) | (bj[2] > bi[5]) |
+                    (bj[5] < bi[2]))
+                    continue;
+                const int32_t *tb = tri + 3 * (i64)loc[j];
+                int sh = (ta[0] == tb[0]) + (ta[0] == tb[1]) + (ta[0] == tb[2]) + (ta[1] == tb[0]) + (ta[1] == tb[1]) +
+                         (ta[1] == tb[2]) + (ta[2] == tb[0]) + (ta[2] == tb[1]) + (ta[2] == tb[2]);
+                if (sh >= 2)
+                    continue;
+                /* either triangle wholly on one side of the other's plane (shared vertices aside): no crossing */
+                int side = 0;
+                for (int pass = 0; pass < 2 && !side; pass++) {
+                    const double *P = pass ? pl[j] : pl[i];
+                    const int32_t *x = pass ? ta : tb, *y = pass ? tb : ta;
+                    int pos = 0, neg = 0;
+                    for (int k = 0; k < 3; k++) {
+                        if (x[k] == y[0] || x[k] == y[1] || x[k] == y[2])
+                            continue;
+                        const double *q = V + 3 * (i64)x[k];
+                        double d = P[0] * q[0] + P[1] * q[1] + P[2] * q[2] - P[3];
+                        pos += d > P[4];
+                        neg += d < -P[4];
+                    }
+                    side = (pos && !neg) || (neg && !pos);
+                }
+                if (side || !tri_cross(V, ta, tb))
+                    continue;
+                if (n < cap) {
+                    pairs[2 * n] = loc[i] < loc[j] ? loc[i] : loc[j];
+                    pairs[2 * n + 1] = loc[i] < loc[j] ? loc[j] : loc[i];
+                }
+                n++;
+            }
+        }
+    }
+    free(tstamp);
+    free(loc);
+    free(box);
+    free(pl);
     return n;
 }
 

@@ -92,6 +92,8 @@ _quarters = kernel("sn_quarters", [I32, I64, I64, I32, i64, i64, i64, I32, U16])
 _label_volumes = kernel("sn_label_volumes", [F64, I32, U16, F64, i64, i64, F64])
 _volume_matrix = kernel("sn_volume_matrix", [F64, U16, I64, I32, U8, i64, i64, i64, I64, F64, i64], i64)
 _offset = kernel("sn_offset", [F64, F64, F64, U16, I64, I32, U8, F64, i64, i64])
+_vertex_triangles = kernel("sn_vertex_triangles", [I32, i64, i64, I64, I32], i64)
+_guard_pairs = kernel("sn_guard_pairs", [F64, I32, i64, I64, I32, I64, I32, i64, i64, I32, i64], i64)
 _label_lists = kernel("sn_label_lists", [U16, i64, i64, I64, I64])
 _label_mesh = kernel("sn_label_mesh", [F64, I32, I64, i64, i64, I32, I64, F64], i64)
 _histogram = kernel("sn_histogram", [PTR, i64, i64, i64, i64, i64, I64], i64)
@@ -274,6 +276,8 @@ def _volumes(V, T, dense, nlab, o=None):
     return acc / 6.0
 
 
+#: Rounds of the crossing guard (each puts back one ring more).
+GUARD_ROUNDS = 6
 #: Up to this many labels the volume system is a dense matrix (else scipy.sparse).
 _DENSE_MAX = 2048
 
@@ -323,29 +327,35 @@ def _volume_matrix_of(N, qlab, start, inc, vflag, nvs, nlab):
 
 
 def _solve_spd(K, b, rtol=1e-10, maxiter=None):
-    """x with K x = b for a small symmetric positive (semi)definite sparse K:
-    conjugate gradients with a Jacobi preconditioner, in plain numpy (a dense
-    or BLAS-backed solve leaves BLAS threads spinning on the CPU afterwards)."""
-    diag = np.diagonal(K) if isinstance(K, np.ndarray) else K.diagonal()
+    """x with K x = b for a small symmetric positive (semi)definite K (dense
+    or scipy.sparse): conjugate gradients with a Jacobi preconditioner, in
+    elementwise numpy only (a BLAS call - dot, matmul, solve - leaves
+    OpenBLAS threads spinning on the CPU for a while afterwards)."""
+    dense = isinstance(K, np.ndarray)
+    diag = np.diagonal(K) if dense else K.diagonal()
     inv = np.where(diag > 0, 1.0 / np.where(diag > 0, diag, 1.0), 0.0)
+
+    def mul(p):
+        return (K * p).sum(axis=1) if dense else K @ p
+
     x = np.zeros_like(b)
     r = b.copy()
     z = inv * r
     p = z.copy()
-    rz = float(r @ z)
-    stop = rtol * float(np.sqrt(b @ b))
+    rz = float((r * z).sum())
+    stop = rtol * float(np.sqrt((b * b).sum()))
     for _ in range(maxiter or 4 * len(b) + 10):
-        if np.sqrt(float(r @ r)) <= stop:
+        if np.sqrt(float((r * r).sum())) <= stop:
             break
-        q = K @ p
-        pq = float(p @ q)
+        q = mul(p)
+        pq = float((p * q).sum())
         if pq <= 0:
             break
         alpha = rz / pq
         x += alpha * p
         r -= alpha * q
         z = inv * r
-        rz, rz_old = float(r @ z), rz
+        rz, rz_old = float((r * z).sum()), rz
         p = z + (rz / rz_old) * p
     return x
 
@@ -378,6 +388,113 @@ def _match_volumes(V, T, tl, quad, qlab, start, inc, vflag, nvs, nlab, target, c
         V, spare = spare, V
         place(V)
     return V, steps
+
+
+def _crossings(V, T, vts, vt, gs, gv):
+    """Crossing triangle pairs (K, 2) around the vertex groups (gs, gv)."""
+    ng = len(gs) - 1
+    if ng <= 0:
+        return np.zeros((0, 2), np.int32)
+
+    def part(a, b):
+        cap = 64
+        while True:
+            out = np.empty((cap, 2), np.int32)
+            n = _guard_pairs(V, T, len(T), vts, vt, gs, gv, a, b, out, cap)
+            if n < 0:
+                raise MemoryError("surface nets: out of memory")
+            if n <= cap:
+                return out[:n]
+            cap = n
+
+    pairs = np.concatenate(parallel(part, ng, min_items=1 << 10))
+    return np.unique(pairs, axis=0) if len(pairs) else pairs
+
+
+def _groups(keys: np.ndarray, verts: np.ndarray):
+    """CSR (starts, vertices) of vertices grouped by equal consecutive keys."""
+    if not len(verts):
+        return np.zeros(1, np.int64), np.zeros(0, np.int32)
+    cut = np.flatnonzero(np.diff(keys)) + 1
+    gs = np.concatenate([[0], cut, [len(verts)]]).astype(np.int64)
+    return gs, np.ascontiguousarray(verts, dtype=np.int32)
+
+
+def _guard(V, T, nvs, tv_anchor, vflag, vcell, raw_pos, M, tvec, place):
+    """Put back the unsmoothed positions where smoothing made sheets cross.
+
+    Split and fat cells are where sheets meet at a point or an edge;
+    smoothing moves each on its own and, rarely, through another. The
+    triangles on each split cell's copies, and on each fat cell's extra
+    vertices, are tested against each other; the vertices of crossing
+    triangles, and a ring around them growing each round, go back to their
+    extracted positions (which cannot cross: every 2x2x2 configuration is
+    checked), until none cross. Returns (V, rounds, vertices put back).
+    """
+    nv = len(V)
+    copies = np.flatnonzero((vflag & 3) == 2)
+    verts = np.concatenate([copies, np.arange(nvs, nv)])
+    cells = vcell[np.concatenate([copies, tv_anchor]).astype(np.int64)].astype(np.int64)
+    keys = (cells[:, 0] * (1 << 21) + cells[:, 1]) * (1 << 21) + cells[:, 2]
+    order = np.argsort(keys, kind="stable")
+    gs, gv = _groups(keys[order], verts[order])
+    if len(gs) <= 1:
+        return V, 0, 0
+    vts = np.empty(nv + 1, np.int64)
+    vt = np.empty(3 * len(T), np.int32)
+    if _vertex_triangles(T, len(T), nv, vts, vt) < 0:
+        raise MemoryError("surface nets: out of memory")
+    aorder = np.argsort(tv_anchor, kind="stable")
+    anchors = tv_anchor[aorder]
+
+    def extras_of(verts):
+        """The extra vertices of the fat cells whose centres are among verts."""
+        a = np.searchsorted(anchors, verts, "left")
+        b = np.searchsorted(anchors, verts, "right")
+        n = b - a
+        if not n.sum():
+            return np.zeros(0, np.int64)
+        first = np.repeat(a - np.concatenate([[0], np.cumsum(n)[:-1]]), n)
+        return nvs + aorder[first + np.arange(int(n.sum()))]
+
+    def tris_of(verts):
+        """Triangles on any of the given vertices (through the incidence lists)."""
+        lo, hi = vts[verts], vts[verts + 1]
+        n = hi - lo
+        if not n.sum():
+            return np.zeros(0, np.int64)
+        first = np.repeat(lo - np.concatenate([[0], np.cumsum(n)[:-1]]), n)
+        return np.unique(vt[first + np.arange(int(n.sum()))])
+
+    def smoothing_ids(verts):
+        verts = np.where(verts >= nvs, tv_anchor[np.maximum(verts - nvs, 0)], verts)
+        return np.unique(verts[verts < nvs])
+
+    back = np.zeros(nvs, bool)
+    rounds = 0
+    for rounds in range(1, GUARD_ROUNDS + 1):
+        pairs = _crossings(V, T, vts, vt, gs, gv)
+        if not len(pairs):
+            return V, rounds - 1, int(back.sum())
+        hit = smoothing_ids(np.unique(T[pairs.ravel()].ravel()))
+        for _ in range(rounds):  # grow: one ring more each round
+            ring = T[tris_of(np.concatenate([hit, extras_of(hit)]))].ravel()
+            hit = np.union1d(hit, smoothing_ids(np.unique(ring)))
+        new = hit[~back[hit]]
+        back[hit] = True
+        p = raw_pos[new].astype(np.float64)
+        V[new] = p[:, :1] * M[:, 0] + p[:, 1:2] * M[:, 1] + p[:, 2:] * M[:, 2] + tvec  # (no BLAS call)
+        place(V)
+        # check again around the groups that touch a put-back vertex
+        near = np.zeros(nv, bool)
+        near[np.unique(T[tris_of(np.concatenate([new, extras_of(new)]))].ravel())] = True
+        sel = np.flatnonzero(np.add.reduceat(near[gv].astype(np.int64), gs[:-1]) > 0)
+        gs_new = np.concatenate([[0], np.cumsum(gs[sel + 1] - gs[sel])]).astype(np.int64)
+        gv = np.concatenate([gv[gs[k]:gs[k + 1]] for k in sel]).astype(np.int32) if len(sel) else gv[:0]
+        gs = gs_new
+        if len(gs) <= 1:
+            break
+    return V, rounds, int(back.sum())
 
 
 def _det3(m: np.ndarray) -> float:
@@ -497,6 +614,7 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
     inc = np.empty(4 * nq, np.int32)
     _incidence(quad, nq, nvs, start, inc)
     x = pos
+    raw_pos = pos.copy() if not raw and smoothing_iterations > 0 else None
     del pos
     if not raw and smoothing_iterations > 0:
         scount = np.empty(nvs, np.uint8)
@@ -544,6 +662,9 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
     if not raw and preserve_volume and smoothing_iterations > 0 and nlab:
         V, sweeps = _match_volumes(V, T, tl, quad, qlab, start, inc, vflag, nvs, nlab, target, sel_counts,
                                    -1.0 if qflip else 1.0, MAX_OFFSET_VOXELS * float(volume.spacing.min()), place)
+    if raw_pos is not None:
+        V, rounds, back = _guard(V, T, nvs, tv_anchor, vflag, vcell, raw_pos, M, tvec, place)
+        stats.update(guard_rounds=rounds, guard_vertices=back)
     stats.update(volume_steps=sweeps, seconds_extract=round(t_extract - t_start, 4),
                  seconds_smooth=round(t_smooth - t_extract, 4),
                  seconds_total=round(time.perf_counter() - t_start, 4))
