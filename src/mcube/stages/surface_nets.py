@@ -133,6 +133,11 @@ class LabelSurfaces:
     voxel_counts: np.ndarray
     voxel_size_mm3: float
     stats: dict = field(default_factory=dict)
+    raw: bool = False
+    #: the copies of split cells and the vertices of fat cells, grouped per cell
+    #: (CSR starts, vertex ids): where sheets meet, the only places an
+    #: unsmoothed surface needs a crossing test (see :meth:`check`)
+    groups: tuple | None = field(default=None, repr=False)
     _lists: tuple | None = field(default=None, repr=False)
     _scratch: threading.local = field(default_factory=threading.local, repr=False)
 
@@ -185,6 +190,45 @@ class LabelSurfaces:
         """Signed mesh volume of every label (one pass over the shared triangles)."""
         return _volumes(self.vertices, self.triangles, self.tri_index, len(self.labels))[1:]
 
+    def check(self, label: int, *, full: bool | None = None):
+        """mcube's print-readiness check of one label's mesh.
+
+        The full self-intersection test runs on smoothed surfaces. An
+        unsmoothed one (``raw=True``) cannot self-intersect away from split
+        and fat cells (its quads lie in the voxel faces and meet only at shared
+        edges and vertices), so there the BVH test is replaced by the local
+        crossing test among the triangles on each such cell, and the check
+        costs its topology passes only. ``full=True`` forces the full test.
+        """
+        from ..mesh.check import check_mesh
+
+        mesh = self.mesh(label)
+        if full or (full is None and not self.raw):
+            return check_mesh(mesh)
+        res = check_mesh(mesh, intersections=False)
+        n = self.local_crossings(label)
+        res.self_intersections = n
+        if n:
+            res.problems.append(f"{n} self-intersecting face pair{'s' if n != 1 else ''}")
+            res.print_ready = False
+        return res
+
+    def local_crossings(self, label: int | None = None) -> int:
+        """Crossing triangle pairs among the triangles on each split or fat
+        cell (of one label's mesh, or all)."""
+        if self.groups is None or len(self.groups[0]) <= 1:
+            return 0
+        vts = np.empty(len(self.vertices) + 1, np.int64)
+        vt = np.empty(3 * len(self.triangles), np.int32)
+        if _vertex_triangles(self.triangles, len(self.triangles), len(self.vertices), vts, vt) < 0:
+            raise MemoryError("surface nets: out of memory")
+        pairs = _crossings(self.vertices, self.triangles, vts, vt, *self.groups)
+        if label is None or not len(pairs):
+            return int(len(pairs))
+        k = self.index(label) + 1
+        inl = (self.tri_index[:, 0] == k) | (self.tri_index[:, 1] == k)
+        return int(np.count_nonzero(inl[pairs[:, 0]] & inl[pairs[:, 1]]))
+
     def face_labels(self, label: int) -> np.ndarray:
         """Per face of :meth:`mesh`: the label value on the other side (0: background/unselected)."""
         start, entries = self._label_lists()
@@ -192,6 +236,29 @@ class LabelSurfaces:
         ent = entries[start[k]:start[k + 1]]
         t, rev = ent >> 1, ent & 1
         return np.concatenate([[0], self.labels]).astype(np.int64)[self.tri_index[t, 1 - rev]]
+
+
+def check_raw_marching_cubes(mesh: Mesh):
+    """mcube's print-readiness check of an unsmoothed marching-cubes surface,
+    without the self-intersection test when it cannot find anything.
+
+    Each triangle of plain marching cubes lies in one cube; neighbouring cubes
+    share the crossing point of every shared edge and, with consistent
+    disambiguation, the same segments on every shared face, so triangles of
+    different cubes meet only in shared edges and vertices; within a cube the
+    case table's triangles are disjoint for any crossing positions on the
+    cube's edges (every sign pattern checked, tests/test_surface_nets.py).
+    What can still overlap are degenerate triangles (a crossing at a cube
+    corner: the level equal to a voxel value), which show up as degenerate
+    faces or coincident vertices: only then does the full test run.
+    """
+    from ..mesh.check import check_mesh
+
+    res = check_mesh(mesh, intersections=False)
+    if res.degenerate_faces or res.welded_vertices or res.nonfinite_vertices:
+        return check_mesh(mesh)
+    res.self_intersections = 0
+    return res
 
 
 # ---------------------------------------------------------------------------
@@ -270,14 +337,18 @@ def _volumes(V, T, dense, nlab, o=None):
         _label_volumes(V, T, dense, o, a, b, out)
         return out
 
-    acc = sum(parallel(part, len(T), min_items=1 << 16))
-    if isinstance(acc, int):
-        acc = np.zeros(nlab + 1)
+    # fixed chunks, summed in order: the same result on any number of threads
+    acc = np.zeros(nlab + 1)
+    for p in parallel(part, len(T), min_items=1 << 16, chunks=_CHUNKS):
+        acc += p
     return acc / 6.0
 
 
 #: Rounds of the crossing guard (each puts back one ring more).
 GUARD_ROUNDS = 6
+#: Sums over the mesh are split into this many chunks whatever the thread count
+#: (the same floating-point result on any machine).
+_CHUNKS = 8
 #: Up to this many labels the volume system is a dense matrix (else scipy.sparse).
 _DENSE_MAX = 2048
 
@@ -310,7 +381,7 @@ def _volume_matrix_of(N, qlab, start, inc, vflag, nvs, nlab):
                 return key[:n], val[:n]
             cap *= 4
 
-    parts = parallel(part, nvs, min_items=1 << 15)
+    parts = parallel(part, nvs, min_items=1 << 15, chunks=_CHUNKS)
     key = np.concatenate([p[0] for p in parts])
     val = np.concatenate([p[1] for p in parts])
     m, l = key // (nlab + 1), key % (nlab + 1)
@@ -420,7 +491,18 @@ def _groups(keys: np.ndarray, verts: np.ndarray):
     return gs, np.ascontiguousarray(verts, dtype=np.int32)
 
 
-def _guard(V, T, nvs, tv_anchor, vflag, vcell, raw_pos, M, tvec, place):
+def _cell_groups(nvs, nv, tv_anchor, vflag, vcell):
+    """The copies of each split cell and the extra vertices of each fat cell,
+    grouped per cell: (CSR starts, vertex ids)."""
+    copies = np.flatnonzero((vflag & 3) == 2)
+    verts = np.concatenate([copies, np.arange(nvs, nv)])
+    cells = vcell[np.concatenate([copies, tv_anchor]).astype(np.int64)].astype(np.int64)
+    keys = (cells[:, 0] * (1 << 21) + cells[:, 1]) * (1 << 21) + cells[:, 2]
+    order = np.argsort(keys, kind="stable")
+    return _groups(keys[order], verts[order])
+
+
+def _guard(V, T, nvs, tv_anchor, groups, raw_pos, M, tvec, place):
     """Put back the unsmoothed positions where smoothing made sheets cross.
 
     Split and fat cells are where sheets meet at a point or an edge;
@@ -432,12 +514,7 @@ def _guard(V, T, nvs, tv_anchor, vflag, vcell, raw_pos, M, tvec, place):
     checked), until none cross. Returns (V, rounds, vertices put back).
     """
     nv = len(V)
-    copies = np.flatnonzero((vflag & 3) == 2)
-    verts = np.concatenate([copies, np.arange(nvs, nv)])
-    cells = vcell[np.concatenate([copies, tv_anchor]).astype(np.int64)].astype(np.int64)
-    keys = (cells[:, 0] * (1 << 21) + cells[:, 1]) * (1 << 21) + cells[:, 2]
-    order = np.argsort(keys, kind="stable")
-    gs, gv = _groups(keys[order], verts[order])
+    gs, gv = groups
     if len(gs) <= 1:
         return V, 0, 0
     vts = np.empty(nv + 1, np.int64)
@@ -662,11 +739,13 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
     if not raw and preserve_volume and smoothing_iterations > 0 and nlab:
         V, sweeps = _match_volumes(V, T, tl, quad, qlab, start, inc, vflag, nvs, nlab, target, sel_counts,
                                    -1.0 if qflip else 1.0, MAX_OFFSET_VOXELS * float(volume.spacing.min()), place)
+    groups = _cell_groups(nvs, len(V), tv_anchor, vflag, vcell)
     if raw_pos is not None:
-        V, rounds, back = _guard(V, T, nvs, tv_anchor, vflag, vcell, raw_pos, M, tvec, place)
+        V, rounds, back = _guard(V, T, nvs, tv_anchor, groups, raw_pos, M, tvec, place)
         stats.update(guard_rounds=rounds, guard_vertices=back)
     stats.update(volume_steps=sweeps, seconds_extract=round(t_extract - t_start, 4),
                  seconds_smooth=round(t_smooth - t_extract, 4),
                  seconds_total=round(time.perf_counter() - t_start, 4))
     return LabelSurfaces(V, T, tl, sel.astype(np.int64), sel_counts.astype(np.int64),
-                         abs(float(_det3(A[:3, :3]))), stats)
+                         abs(float(_det3(A[:3, :3]))), stats, raw=bool(raw or smoothing_iterations <= 0),
+                         groups=groups)
