@@ -1,40 +1,51 @@
-"""Multi-label extraction: mcube's ``extract_labels`` against the usual alternatives.
+"""Multi-label surfaces: mcube's surface nets against vtkSurfaceNets3D, side by side.
 
-Builds a 512 x 512 x 300 label map with 100 ellipsoidal blobs of varied sizes
-(radii 4-70 voxels, neighbours touching along shared faces) and times, in one
-run so the ratios are comparable on a shared machine:
+Two label maps:
 
-* ``extract_labels`` with its defaults (mask Gaussian of one voxel, volume-
-  matched level) and unsmoothed at 0.5, each with 2 forked processes, 2
-  threads and 1 worker (the threads-vs-processes measurement);
-* a naive loop: full-volume ``data == label`` then skimage marching cubes on
-  the whole mask, per label (timed on ``--naive`` labels, extrapolated);
-* the lead's single-label path ``extract_surface(volume, label=...)`` per label
-  (full-volume comparison, crop, marching cubes);
-* VTK ``vtkSurfaceNets3D`` (its default smoothing on) and
-  ``vtkDiscreteFlyingEdges3D`` on the whole map, STDThread backend.
+* ``big``: 512 x 512 x 300, 100 ellipsoidal blobs of varied sizes (radii
+  4-70 voxels, neighbours touching along shared faces), 0.8 x 0.8 x 1.5 mm;
+* ``atlas``: a brain-atlas-like map at 1 mm, 143 x 155 x 181, uint16 ids up
+  to 2035: 70 cortical parcels (1001-1035, 2001-2035: a folded shell cut
+  into wavy, ragged Voronoi regions), white matter, cerebellum, brainstem,
+  ventricles and nested deep structures (about 110 labels).
 
-Each method runs in a fresh interpreter (the map is passed as a temporary
-.npy); prints wall and CPU time (medians of ``--repeat``; CPU / wall is the
-parallelism obtained), peak resident memory above the loaded map (process
-plus children, sampled every 5 ms), the ratio to the first row and the load
-average (other jobs on a shared machine stretch wall times).
+Three measurements, in one run:
 
-Run:  PYTHONPATH=src python benchmarks/bench_labels.py [--repeat 3] [--naive 10] [--only KEY ...]
+1. **In-process extraction + smoothing of all labels** (each tool with its
+   defaults; VTK: ``vtkSurfaceNets3D``, STDThread backend, 2 threads, its
+   default constrained smoothing, triangles out; mcube: ``label_surfaces``,
+   2 threads: extraction, lambda|mu smoothing, volume matching and the
+   crossing guard). One fresh interpreter per map runs rounds in which both
+   tools run once, in rotating order; reported: medians of wall and CPU
+   seconds, and the median of the per-round ratios (which cancels most of a
+   shared machine's drift).
+2. **Peak memory** of one call, one fresh interpreter per (map, tool): peak
+   resident memory above the loaded map, sampled every 5 ms.
+3. **The whole command** on the atlas as a ``.nii.gz``, each run a fresh
+   process, alternating: a VTK script (import vtk, load with nibabel,
+   ``vtkSurfaceNets3D``, write one ``.vtp``) against ``mcube extract
+   ATLAS.nii.gz --labels all -o out/ --engine surfacenets`` (every structure
+   written, checked, reported; with mcube's default 50 % decimation and
+   with ``--decimate 0``, which does what the VTK script does).
+
+Run:  PYTHONPATH=src python benchmarks/bench_labels.py [--repeat 5] [--only big atlas] [--skip-command]
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import resource
 import statistics
+import subprocess
+import sys
+import tempfile
 import threading
 import time
 
 import numpy as np
 
-from mcube.model import Volume
-from mcube.stages.extract import extract_surface
-from mcube.stages.labels_extract import extract_labels, locate_labels
+SPACING = {"big": (0.8, 0.8, 1.5), "atlas": (1.0, 1.0, 1.0)}
 
 
 def make_label_map(shape=(512, 512, 300), n_labels=100, seed=7) -> np.ndarray:
@@ -66,27 +77,77 @@ def make_label_map(shape=(512, 512, 300), n_labels=100, seed=7) -> np.ndarray:
     return lab
 
 
-class PeakRSS:
-    """Peak resident memory of this process and its children above the value at entry.
+def make_atlas(shape=(143, 155, 181), seed=3, noise=0.003) -> np.ndarray:
+    """A brain-atlas-like uint16 label map at 1 mm (about 110 labels, ids up to 2035).
 
-    Sampled every few ms in a thread. Each method runs in a fresh interpreter
-    (see ``main``), so memory freed by an earlier method cannot hide a peak.
+    Cortex: the shell between a folded outer surface and a folded white-matter
+    surface, cut into 35 parcels per hemisphere by the nearest of random
+    directions, with wavy boundaries (a smooth random field) and ragged ones
+    (``noise``: per-voxel jitter of the nearest-direction test), as registered
+    parcellations are. Inside: white matter per hemisphere, nested deep
+    structures (ellipsoids per hemisphere), ventricles, brainstem, cerebellum.
     """
+    rng = np.random.default_rng(seed)
+    ni, nj, nk = shape
+    g = np.ogrid[0:ni, 0:nj, 0:nk]
+    c = np.array([ni / 2, nj / 2, nk / 2 + 5])
+    R = np.array([62.0, 72.0, 62.0])
+    x, y, z = [(gi - ci) / ri for gi, ci, ri in zip(g, c, R)]
+    r = np.sqrt(x * x + y * y + z * z).astype(np.float32)
+    th = np.arctan2(y, x)
+    ph = np.arctan2(z, np.sqrt(x * x + y * y))
+    fold = (0.07 * np.sin(11 * th) * np.cos(9 * ph) + 0.05 * np.sin(17 * th + 5 * ph)
+            + 0.04 * np.cos(23 * ph - 4 * th) + 0.03 * np.sin(31 * th - 13 * ph)).astype(np.float32)
+    brain = r < 1.0 + fold
+    wm = r < 0.93 + fold * 1.6 - 0.04
+    lab = np.zeros(shape, np.uint16)
+    n = 35
+    u = rng.normal(size=(2 * n, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    u[:n, 0] = -np.abs(u[:n, 0])
+    u[n:, 0] = np.abs(u[n:, 0])
+    ids = np.concatenate([1001 + np.arange(n), 2001 + np.arange(n)]).astype(np.uint16)
+    idx = np.nonzero(brain & ~wm)
+    P = np.stack([x.reshape(-1)[idx[0]], y.reshape(-1)[idx[1]], z.reshape(-1)[idx[2]]], 1)
+    P /= np.linalg.norm(P, axis=1, keepdims=True) + 1e-9
+    wav = sum(np.sin(f * (P @ rng.normal(size=3)) + rng.uniform(0, 6.3)) for f in (5, 9, 14))[:, None]
+    d = P @ u.T + 0.03 * wav * rng.normal(size=(1, 2 * n)) + rng.normal(scale=noise, size=(len(P), 2 * n))
+    lab[idx] = ids[np.argmax(d, axis=1)]
+    lab[wm & (x < 0)] = 2
+    lab[wm & (x >= 0)] = 41
+    deep = [(10, (0.18, 0.05, 0.05), (0.12, 0.16, 0.12)), (11, (0.22, -0.25, 0.15), (0.07, 0.15, 0.08)),
+            (12, (0.38, -0.05, 0.0), (0.08, 0.16, 0.12)), (13, (0.30, -0.02, -0.02), (0.04, 0.08, 0.07)),
+            (17, (0.35, 0.25, -0.30), (0.06, 0.18, 0.07)), (18, (0.35, 0.02, -0.35), (0.07, 0.07, 0.07)),
+            (4, (0.10, -0.05, 0.18), (0.05, 0.30, 0.10)), (5, (0.12, 0.35, -0.05), (0.03, 0.05, 0.04)),
+            (26, (0.15, -0.35, -0.15), (0.04, 0.05, 0.04)), (28, (0.12, 0.05, -0.25), (0.06, 0.08, 0.05)),
+            (30, (0.30, 0.10, 0.20), (0.02, 0.02, 0.02)), (31, (0.12, 0.35, 0.15), (0.03, 0.03, 0.03))]
+    right = {10: 49, 11: 50, 12: 51, 13: 52, 17: 53, 18: 54, 4: 43, 5: 44, 26: 58, 28: 60, 30: 62, 31: 63}
+    for lid, cc, rr in deep:
+        for side in (-1, 1):
+            q = ((x - side * cc[0]) / rr[0]) ** 2 + ((y - cc[1]) / rr[1]) ** 2 + ((z - cc[2]) / rr[2]) ** 2
+            lab[(q < 1) & brain] = lid if side < 0 else right[lid]
+    lab[(x / 0.02) ** 2 + ((y - 0.05) / 0.15) ** 2 + ((z + 0.05) / 0.08) ** 2 < 1] = 14
+    bs = (x / 0.1) ** 2 + ((y - 0.35) / 0.12) ** 2 + ((z + 0.75) / 0.35) ** 2 < 1
+    lab[bs] = 16
+    lab[(x / 0.03) ** 2 + ((y - 0.45) / 0.03) ** 2 + ((z + 0.55) / 0.05) ** 2 < 1] = 15
+    for side, (cg, cw) in ((-1, (8, 7)), (1, (47, 46))):
+        q = ((x - side * 0.3) / 0.35) ** 2 + ((y - 0.7) / 0.25) ** 2 + ((z + 0.6) / 0.25) ** 2
+        cer = (q < 1) & ~bs
+        lab[cer] = cg
+        lab[cer & (q < 0.6)] = cw
+    for t, cid in enumerate(range(251, 256)):
+        lab[(x / 0.05) ** 2 + ((y - (-0.3 + 0.15 * t)) / 0.08) ** 2 + ((z - 0.3) / 0.04) ** 2 < 1] = cid
+    lab[(r < 1.06) & (lab == 0) & (r > 1.0 + fold)] = 24
+    return lab
+
+
+class PeakRSS:
+    """Peak resident memory of this process above the value at entry, sampled every few ms."""
 
     def __init__(self, interval=0.005):
         import psutil
 
         self.proc, self.interval = psutil.Process(), interval
-
-    def _rss(self):
-        total = self.proc.memory_info().rss
-        for c in self.proc.children(recursive=True):
-            try:
-                # Forked children share the parent's pages; count what they add.
-                total += c.memory_full_info().uss
-            except Exception:  # child exited between listing and reading
-                pass
-        return total
 
     def __enter__(self):
         self.base = self.peak = self.proc.memory_info().rss
@@ -97,7 +158,7 @@ class PeakRSS:
 
     def _run(self):
         while not self._stop.is_set():
-            self.peak = max(self.peak, self._rss())
+            self.peak = max(self.peak, self.proc.memory_info().rss)
             time.sleep(self.interval)
 
     def __exit__(self, *exc):
@@ -106,175 +167,202 @@ class PeakRSS:
         self.mb = (self.peak - self.base) / 2**20
 
 
-def naive_loop(volume: Volume, labels) -> int:
-    from skimage.measure import marching_cubes
+# ---------------------------------------------------------------------------
+# The two tools
+# ---------------------------------------------------------------------------
 
-    faces = 0
-    for v in labels:
-        mask = volume.data == v
-        _, f, _, _ = marching_cubes(mask.astype(np.float32), 0.5)
-        faces += len(f)
-    return faces
-
-
-def single_label_loop(volume: Volume, labels) -> int:
-    return sum(extract_surface(volume, label=v).n_faces for v in labels)
-
-
-def vtk_image(labels: np.ndarray, affine: np.ndarray):
+def vtk_image(labels: np.ndarray, spacing):
     import vtk
     from vtk.util import numpy_support
 
     img = vtk.vtkImageData()
     img.SetDimensions(*labels.shape)
-    sp = np.linalg.norm(affine[:3, :3], axis=0)
-    img.SetSpacing(*sp)
-    img.SetOrigin(*affine[:3, 3])
+    img.SetSpacing(*spacing)
     # VTK wants x fastest: Fortran order of our [i, j, k] array.
-    arr = numpy_support.numpy_to_vtk(labels.ravel(order="F"), deep=True)
-    img.GetPointData().SetScalars(arr)
+    img.GetPointData().SetScalars(numpy_support.numpy_to_vtk(labels.ravel(order="F"), deep=True))
     return img
 
 
-def vtk_run(kind: str, img, values) -> int:
+def run_vtk(img, values) -> int:
     import vtk
 
-    f = vtk.vtkSurfaceNets3D() if kind == "surfacenets" else vtk.vtkDiscreteFlyingEdges3D()
+    f = vtk.vtkSurfaceNets3D()
     f.SetInputData(img)
     for i, v in enumerate(values):
         f.SetValue(i, float(v))
-    if kind == "surfacenets":
-        f.SetOutputMeshTypeToTriangles()
+    f.SetOutputMeshTypeToTriangles()
     f.Update()
     return f.GetOutput().GetNumberOfCells()
 
 
-def cpu_seconds() -> float:
-    """User + system CPU of this process and its reaped children."""
-    import resource
+def run_mcube(volume) -> int:
+    from mcube.stages.surface_nets import label_surfaces
 
-    a, b = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
+    return len(label_surfaces(volume).triangles)
 
 
-def timed(fn, repeat):
-    """Median wall and CPU seconds over ``repeat`` runs, peak MB, last result.
+def _load(path, case):
+    from mcube.model import Volume
 
-    CPU time is reported because wall time on a shared 2-core machine depends
-    on the other jobs: CPU / wall is the parallelism actually obtained.
-    """
-    times, cpus, peak, out = [], [], 0.0, None
-    for _ in range(repeat):
-        with PeakRSS() as p:
-            t, c = time.perf_counter(), cpu_seconds()
-            out = fn()
-            times.append(time.perf_counter() - t)
-            cpus.append(cpu_seconds() - c)
-        peak = max(peak, p.mb)
-    return statistics.median(times), statistics.median(cpus), peak, out
+    data = np.load(path)
+    return data, Volume(data, np.diag(list(SPACING[case]) + [1.0]), kind="labels")
 
 
-def _faces(out):
-    return out if isinstance(out, (int, float)) else sum(m.mesh.n_faces for m in out)
-
-
-KEYS = ("default-threads", "default-procs", "default-serial", "raw-threads", "raw-procs", "raw-serial",
-        "naive", "single", "surfacenets", "dfe")
-
-
-def methods(volume: Volume, present, sub, img=None):
-    """key -> (name, callable, scale): ``scale`` extrapolates a subset to all labels."""
-    scale = len(present) / len(sub)
-    return {
-        "default-threads": ("extract_labels default (sigma 1 vox, volume-matched), 2 threads",
-                            lambda: extract_labels(volume), 1.0),
-        "default-procs": ("extract_labels default, 2 processes",
-                          lambda: extract_labels(volume, parallel="processes"), 1.0),
-        "default-serial": ("extract_labels default, 1 worker",
-                           lambda: extract_labels(volume, workers=1), 1.0),
-        "raw-procs": ("extract_labels unsmoothed at 0.5, 2 processes",
-                      lambda: extract_labels(volume, smooth_mask_sigma_mm=0, preserve_volume=False,
-                                             parallel="processes"), 1.0),
-        "raw-threads": ("extract_labels unsmoothed at 0.5, 2 threads",
-                        lambda: extract_labels(volume, smooth_mask_sigma_mm=0, preserve_volume=False,
-                                               parallel="threads"), 1.0),
-        "raw-serial": ("extract_labels unsmoothed at 0.5, 1 worker",
-                       lambda: extract_labels(volume, smooth_mask_sigma_mm=0, preserve_volume=False, workers=1), 1.0),
-        "naive": (f"naive: data==label + skimage MC of full mask (x{scale:.0f} from {len(sub)})",
-                  lambda: naive_loop(volume, sub), scale),
-        "single": (f"extract_surface(label=) per label (x{scale:.0f} from {len(sub)})",
-                   lambda: single_label_loop(volume, sub), scale),
-        "surfacenets": ("vtkSurfaceNets3D (its default smoothing), STDThread",
-                        lambda: vtk_run("surfacenets", img, present), 1.0),
-        "dfe": ("vtkDiscreteFlyingEdges3D, STDThread",
-                lambda: vtk_run("dfe", img, present), 1.0),
-    }
-
-
-AFFINE = np.diag([0.8, 0.8, 1.5, 1.0])
-
-
-def worker(key: str, path: str, repeat: int, n_naive: int) -> None:
-    """Run one method in this (fresh) interpreter and print a JSON line."""
-    import json
-
+def worker_time(case: str, path: str, repeat: int) -> None:
+    """Interleaved rounds of both tools in this interpreter; prints one JSON line."""
     import vtk
 
     vtk.vtkSMPTools.SetBackend("STDThread")
-    volume = Volume(np.load(path), AFFINE, kind="labels")
-    present = sorted(locate_labels(volume.data))
-    sub = present[:: max(1, len(present) // n_naive)][:n_naive]
-    img = vtk_image(volume.data, volume.affine) if key in ("surfacenets", "dfe") else None
-    name, fn, scale = methods(volume, present, sub, img)[key]
-    # Warm-up outside the timing: first calls of skimage/scipy/vtk, page-in of the map.
-    extract_labels(volume, present[:2], workers=1)
-    sec, cpu, mb, out = timed(fn, repeat)
-    print(json.dumps({"name": name, "sec": sec * scale, "cpu": cpu * scale, "mb": mb,
-                      "faces": _faces(out) * scale, "extrapolated": scale != 1.0,
-                      "load": os.getloadavg()[0]}))
+    data, volume = _load(path, case)
+    img = vtk_image(data, SPACING[case])
+    values = np.unique(data)[1:]
+    tools = {"mcube": lambda: run_mcube(volume), "vtk": lambda: run_vtk(img, values)}
+    faces = {k: fn() for k, fn in tools.items()}  # warm-up (library loads, caches)
+    rows = {k: [] for k in tools}
+    order = list(tools)
+    for r in range(repeat):
+        for k in order[r % 2:] + order[:r % 2]:
+            c0, t0 = time.process_time(), time.perf_counter()
+            tools[k]()
+            rows[k].append((time.perf_counter() - t0, time.process_time() - c0))
+    ratio_w = statistics.median(a[0] / b[0] for a, b in zip(rows["mcube"], rows["vtk"]))
+    ratio_c = statistics.median(a[1] / b[1] for a, b in zip(rows["mcube"], rows["vtk"]))
+    print(json.dumps({k: {"wall": statistics.median(x[0] for x in v), "cpu": statistics.median(x[1] for x in v),
+                          "faces": faces[k]} for k, v in rows.items()} | {"ratio_wall": ratio_w, "ratio_cpu": ratio_c,
+                                                                           "labels": int(len(values)),
+                                                                           "load": os.getloadavg()[0]}))
+
+
+def worker_memory(case: str, path: str, tool: str) -> None:
+    import vtk
+
+    vtk.vtkSMPTools.SetBackend("STDThread")
+    data, volume = _load(path, case)
+    if tool == "vtk":
+        img = vtk_image(data, SPACING[case])
+        values = np.unique(data)[1:]
+        small = vtk_image(data[:8, :8, :8].copy(), SPACING[case])
+        run_vtk(small, np.unique(data[:8, :8, :8])[1:] if data[:8, :8, :8].any() else [1])
+        fn = lambda: run_vtk(img, values)  # noqa: E731
+    else:
+        from mcube.model import Volume
+
+        run_mcube(Volume(data[:8, :8, :8].copy(), volume.affine, kind="labels"))
+        fn = lambda: run_mcube(volume)  # noqa: E731
+    with PeakRSS() as p:
+        fn()
+    print(json.dumps({"mb": p.mb}))
+
+
+VTK_SCRIPT = r'''
+import sys, numpy as np, nibabel as nib, vtk
+from vtk.util import numpy_support
+vtk.vtkSMPTools.SetBackend("STDThread")
+img = nib.load(sys.argv[1]); lab = np.asarray(img.dataobj)
+im = vtk.vtkImageData(); im.SetDimensions(*lab.shape); im.SetSpacing(*img.header.get_zooms()[:3])
+im.GetPointData().SetScalars(numpy_support.numpy_to_vtk(lab.ravel(order="F"), deep=True))
+f = vtk.vtkSurfaceNets3D(); f.SetInputData(im)
+for i, v in enumerate(np.unique(lab)[1:]): f.SetValue(i, float(v))
+f.SetOutputMeshTypeToTriangles(); f.Update()
+w = vtk.vtkXMLPolyDataWriter(); w.SetFileName(sys.argv[2]); w.SetInputData(f.GetOutput()); w.Write()
+'''
+
+
+def _child_run(cmd, env=None) -> tuple[float, float]:
+    """Wall and CPU (user + system of the child) seconds of one fresh process."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, capture_output=True, env=env)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
+def whole_command(atlas: np.ndarray, repeat: int, tmp: str) -> dict:
+    import nibabel as nib
+
+    nii = os.path.join(tmp, "atlas.nii.gz")
+    img = nib.Nifti1Image(atlas, np.diag([-1.0, -1.0, 1.0, 1.0]))
+    img.set_data_dtype(np.uint16)
+    nib.save(img, nii)
+    script = os.path.join(tmp, "vtk_surfacenets.py")
+    with open(script, "w") as f:
+        f.write(VTK_SCRIPT)
+    src = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "src")
+    env = dict(os.environ, PYTHONPATH=src + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    cmds = {
+        "vtk script": [sys.executable, script, nii, os.path.join(tmp, "out.vtp")],
+        "mcube extract (defaults)": [sys.executable, "-m", "mcube", "extract", nii, "--labels", "all",
+                                     "-o", os.path.join(tmp, "out_a") + "/", "--engine", "surfacenets", "--overwrite"],
+        "mcube extract --decimate 0": [sys.executable, "-m", "mcube", "extract", nii, "--labels", "all",
+                                       "-o", os.path.join(tmp, "out_b") + "/", "--engine", "surfacenets",
+                                       "--decimate", "0", "--overwrite"],
+    }
+    for cmd in cmds.values():  # warm-up: OS caches, any on-disk compilation cache
+        _child_run(cmd, env)
+    rows = {k: [] for k in cmds}
+    keys = list(cmds)
+    for r in range(repeat):
+        for k in keys[r % len(keys):] + keys[:r % len(keys)]:
+            rows[k].append(_child_run(cmds[k], env))
+    out = {}
+    for k, v in rows.items():
+        out[k] = {"wall": statistics.median(x[0] for x in v), "cpu": statistics.median(x[1] for x in v)}
+    rep = json.load(open(os.path.join(tmp, "out_b", "atlas.json")))
+    out["print_ready"] = all(lab.get("print_ready") for lab in rep["labels"])
+    out["structures"] = len(rep["labels"])
+    return out
 
 
 def main(argv=None):
-    import json
-    import subprocess
-    import sys
-    import tempfile
-
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--naive", type=int, default=10, help="labels timed in the naive loops (extrapolated to all)")
-    ap.add_argument("--shape", type=int, nargs=3, default=(512, 512, 300))
-    ap.add_argument("--only", nargs="*", help="method keys to run")
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--only", nargs="*", choices=["big", "atlas"], default=["big", "atlas"])
+    ap.add_argument("--skip-command", action="store_true", help="skip the fresh-process whole-command comparison")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
+    ap.add_argument("--memory", help=argparse.SUPPRESS)
+    ap.add_argument("--case", help=argparse.SUPPRESS)
     ap.add_argument("--map", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    if args.worker:
-        return worker(args.worker, args.map, args.repeat, args.naive)
+    if args.worker == "time":
+        return worker_time(args.case, args.map, args.repeat)
+    if args.worker == "memory":
+        return worker_memory(args.case, args.map, args.memory)
 
-    t = time.perf_counter()
-    data = make_label_map(tuple(args.shape))
-    n = len(locate_labels(data))
-    from mcube.stages.labels_extract import touching_pairs
-
-    print(f"label map {data.shape} uint8, {n} labels, {len(touching_pairs(data))} touching pairs, "
-          f"built in {time.perf_counter() - t:.1f} s; CPUs {len(os.sched_getaffinity(0))}; "
-          f"median of {args.repeat}, each method in a fresh interpreter")
-    keys = args.only or list(KEYS)
-    rows = []
+    print(f"CPUs {len(os.sched_getaffinity(0))}, load {os.getloadavg()[0]:.1f}; medians of {args.repeat} rounds")
     with tempfile.TemporaryDirectory() as tmp:
-        path = os.path.join(tmp, "labels.npy")
-        np.save(path, data)
-        del data
-        for key in keys:
-            cmd = [sys.executable, __file__, "--worker", key, "--map", path,
-                   "--repeat", str(args.repeat), "--naive", str(args.naive)]
-            out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
-            rows.append(json.loads(out.strip().splitlines()[-1]))
-    ref = rows[0]["sec"]
-    print(f"{'method':<72} {'wall s':>8} {'cpu s':>8} {'peak MB':>8} {'x first':>8} {'faces':>10} {'load':>5}")
-    for r in rows:
-        print(f"{r['name']:<72} {r['sec']:8.2f} {r['cpu']:8.2f} {r['mb']:8.0f} {r['sec'] / ref:8.2f} "
-              f"{int(r['faces']):>10} {r['load']:5.1f}{'  (extrapolated)' if r['extrapolated'] else ''}")
+        maps = {}
+        for case in args.only:
+            t = time.perf_counter()
+            maps[case] = make_label_map() if case == "big" else make_atlas()
+            path = os.path.join(tmp, f"{case}.npy")
+            np.save(path, maps[case])
+            print(f"{case}: {maps[case].shape} {maps[case].dtype}, {len(np.unique(maps[case])) - 1} labels, "
+                  f"built in {time.perf_counter() - t:.1f} s")
+        print(f"\n{'in-process, extraction + smoothing':<40} {'mcube wall':>10} {'cpu':>6} {'VTK wall':>9} {'cpu':>6} "
+              f"{'x wall':>7} {'x cpu':>6} {'mcube MB':>9} {'VTK MB':>7} {'x MB':>5}  faces mcube / VTK")
+        for case in args.only:
+            path = os.path.join(tmp, f"{case}.npy")
+            cmd = [sys.executable, __file__, "--worker", "time", "--case", case, "--map", path,
+                   "--repeat", str(args.repeat)]
+            t = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True).stdout.splitlines()[-1])
+            mem = {}
+            for tool in ("mcube", "vtk"):
+                cmd = [sys.executable, __file__, "--worker", "memory", "--memory", tool, "--case", case, "--map", path]
+                out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+                mem[tool] = json.loads(out.splitlines()[-1])["mb"]
+            m, v = t["mcube"], t["vtk"]
+            print(f"{case + ' (' + str(t['labels']) + ' labels)':<40} {m['wall']:10.3f} {m['cpu']:6.3f} {v['wall']:9.3f} "
+                  f"{v['cpu']:6.3f} {t['ratio_wall']:7.2f} {t['ratio_cpu']:6.2f} {mem['mcube']:9.0f} {mem['vtk']:7.0f} "
+                  f"{mem['mcube'] / max(mem['vtk'], 1e-9):5.2f}  {m['faces']} / {v['faces']}  (load {t['load']:.1f})")
+        if not args.skip_command and "atlas" in maps:
+            res = whole_command(maps["atlas"], args.repeat, tmp)
+            ref = res["vtk script"]
+            print(f"\n{'whole command, atlas, fresh processes':<40} {'wall':>7} {'cpu':>7} {'x VTK wall':>11} {'x cpu':>6}")
+            for k in ("vtk script", "mcube extract (defaults)", "mcube extract --decimate 0"):
+                r = res[k]
+                print(f"{k:<40} {r['wall']:7.2f} {r['cpu']:7.2f} {r['wall'] / ref['wall']:11.2f} {r['cpu'] / ref['cpu']:6.2f}")
+            print(f"({res['structures']} structures, all print-ready: {res['print_ready']})")
 
 
 if __name__ == "__main__":

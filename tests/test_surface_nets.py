@@ -146,10 +146,10 @@ def test_shared_boundary_is_exact(raw):
     vertices, no gap, no overlap."""
     lab = np.zeros((24, 24, 24), np.uint8)
     g = np.indices(lab.shape) - 11.5
-    r = np.sqrt((g ** 2).sum(0))
-    lab[r < 10] = 1
-    lab[(r < 10) & (g[0] > 1.3)] = 2  # touching hemispheres, the cut oblique to the grid
-    lab[r < 4] = 3  # nested inside both
+    rad = np.sqrt((g ** 2).sum(0))
+    lab[rad < 10] = 1
+    lab[(rad < 10) & (g[0] > 1.3)] = 2  # touching hemispheres, the cut oblique to the grid
+    lab[rad < 4] = 3  # nested inside both
     s = label_surfaces(Volume(lab, centered_affine(lab.shape, (0.9, 1.1, 1.3), (5, -3, 40), rotation(10, 20, 30)),
                               kind="labels"), raw=raw)
     assert _problems(s) == {}
@@ -198,7 +198,6 @@ def _phantoms():
     out = []
     n = 64
     g = np.indices((n, n, n)).astype(float) - (n - 1) / 2
-    r = np.sqrt((g ** 2).sum(0))
     sp = (0.8, 0.8, 1.6)
     A = np.diag(list(sp) + [1.0])
     xyz = g * np.asarray(sp)[:, None, None, None]

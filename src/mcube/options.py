@@ -93,8 +93,8 @@ class ExtractOptions:
         self.space = self.space.upper()
         if self.normals not in ("mesh", "gradient", "none"):
             raise UsageError(f"--normals must be mesh, gradient or none, got {self.normals!r}")
-        if self.engine not in ("skimage", "fast"):
-            raise UsageError(f"--engine must be skimage or fast, got {self.engine!r}")
+        if self.engine not in ("skimage", "fast", "surfacenets"):
+            raise UsageError(f"--engine must be skimage, fast or surfacenets, got {self.engine!r}")
 
     def smooth_iterations(self, label_map: bool) -> int:
         if self.smooth is not None:

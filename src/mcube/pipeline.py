@@ -175,6 +175,11 @@ def mesh_labels(volume: Volume, targets: list[Target], opts: ExtractOptions, *, 
     """All labels of one label map: one locating pass, per-label crops, parallel extraction."""
     from .stages.labels_extract import extract_labels
 
+    if opts.engine == "surfacenets" and not (opts.fill_holes or opts.hollow_mm):
+        from .stages.surface_nets_job import mesh_labels_surface_nets
+
+        return mesh_labels_surface_nets(volume, targets, opts, normals=normals)
+
     if opts.fill_holes or opts.hollow_mm:
         return [mesh_one(t, opts, normals=normals) for t in targets]  # mask-level stages work per label
     by_label = {t.label: t for t in targets}
@@ -203,13 +208,19 @@ def _signed_volume(mesh: Mesh) -> float:
 
 def finish_mesh(raw: Mesh, stages: list[dict], opts: ExtractOptions, *, target: Target, iso: float, inside: str,
                 voxel_volume_mm3: float | None, normals_field: Volume | None, label_map: bool = False,
-                normals: bool = True) -> Result:
-    """Post-process an extracted surface, then validate, measure and build its report entry."""
+                normals: bool = True, check=None) -> Result:
+    """Post-process an extracted surface, then validate, measure and build its report entry.
+
+    ``check``: the caller's print-readiness check of ``raw``, used when no
+    post-processing stage changes the mesh (else the mesh is checked here).
+    """
     from .mesh.check import check_mesh
     from .mesh.measure import measure
 
     done = process_mesh(raw, opts, label_map=label_map)
     mesh, post, warnings, reference, chk = done.mesh, done.stages, done.warnings, done.reference, done.check
+    if chk is None and check is not None and mesh is raw:
+        chk = check
     stages = stages + post
     shown = target.label if target.label is not None else target.report_label
     mesh = mesh.copy_with(label=shown, name=target.name, color=target.color)
@@ -232,7 +243,7 @@ def finish_mesh(raw: Mesh, stages: list[dict], opts: ExtractOptions, *, target: 
     rep["self_intersections"] = getattr(chk, "self_intersections", None)
     stages.append({"name": "validate", "seconds": round(time.perf_counter() - t0, 4), "faces": mesh.n_faces,
                    "volume_mm3": rep["volume_mm3"]})
-    if opts.deviation and reference is not mesh:
+    if opts.deviation and post and reference is not mesh:  # (no stage ran: the deviation is 0 by definition)
         from .mesh.deviation import surface_deviation
 
         t0 = time.perf_counter()

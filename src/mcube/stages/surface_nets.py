@@ -43,7 +43,6 @@ and voxel counts; :meth:`LabelSurfaces.mesh` gives one label's compact
 from __future__ import annotations
 
 import ctypes
-import math
 import threading
 from dataclasses import dataclass, field
 
@@ -53,6 +52,7 @@ from numpy.ctypeslib import ndpointer
 from ..errors import UsageError
 from ..model import Mesh, Volume
 from ..native import F64, I32, I64, U8, f64, i64, kernel, parallel
+from .surface_nets_post import cell_groups, crossings, guard, incidence, match_volumes, volumes
 
 U16 = ndpointer(dtype=np.uint16, flags="C_CONTIGUOUS")
 F32 = ndpointer(dtype=np.float32, flags="C_CONTIGUOUS")
@@ -62,11 +62,6 @@ PTR = ctypes.c_void_p
 DEFAULT_ITERATIONS = 8
 DEFAULT_RELAXATION = 0.63
 DEFAULT_PASS_BAND = 0.1
-#: Volume correction stops when every label is within this relative error.
-VOLUME_RTOL = 5e-3
-VOLUME_STEPS = 3
-#: Labels smaller than this (voxels) are not offset: specks that smoothing shrinks stay so.
-MIN_MATCHED_VOXELS = 64
 #: Largest offset, in voxels.
 MAX_OFFSET_VOXELS = 1.0
 #: Fat cells: radius of the small octahedron about the centre, in voxels.
@@ -85,15 +80,9 @@ _incidence = kernel("sn_incidence", [I32, i64, i64, I64, I32])
 _stencil = kernel("sn_stencil", [I32, U16, I64, I32, i64, i64, U8, I32, U8])
 _smooth_pass = kernel("sn_smooth_pass", [F32, F32, I64, U8, I32, I32, U8, f64, f64, i64, i64])
 _transform = kernel("sn_transform", [F32, F64, F64, F64, i64, i64])
-_quad_areas = kernel("sn_quad_areas", [F64, I32, i64, i64, F64])
 _place = kernel("sn_place", [F64, i64, I32, I32, F64, F64, f64, i64, i64])
 _triangulate = kernel("sn_triangulate", [F64, I32, U16, U8, i64, I64, i64, I32, I64, i64, i64, I32, U16])
 _quarters = kernel("sn_quarters", [I32, I64, I64, I32, i64, i64, i64, I32, U16])
-_label_volumes = kernel("sn_label_volumes", [F64, I32, U16, F64, i64, i64, F64])
-_volume_matrix = kernel("sn_volume_matrix", [F64, U16, I64, I32, U8, i64, i64, i64, I64, F64, i64], i64)
-_offset = kernel("sn_offset", [F64, F64, F64, U16, I64, I32, U8, F64, i64, i64])
-_vertex_triangles = kernel("sn_vertex_triangles", [I32, i64, i64, I64, I32], i64)
-_guard_pairs = kernel("sn_guard_pairs", [F64, I32, i64, I64, I32, I64, I32, i64, i64, I32, i64], i64)
 _label_lists = kernel("sn_label_lists", [U16, i64, i64, I64, I64])
 _label_mesh = kernel("sn_label_mesh", [F64, I32, I64, i64, i64, I32, I64, F64], i64)
 _histogram = kernel("sn_histogram", [PTR, i64, i64, i64, i64, i64, I64], i64)
@@ -188,7 +177,7 @@ class LabelSurfaces:
 
     def volumes_mm3(self) -> np.ndarray:
         """Signed mesh volume of every label (one pass over the shared triangles)."""
-        return _volumes(self.vertices, self.triangles, self.tri_index, len(self.labels))[1:]
+        return volumes(self.vertices, self.triangles, self.tri_index, len(self.labels))[1:]
 
     def check(self, label: int, *, full: bool | None = None):
         """mcube's print-readiness check of one label's mesh.
@@ -218,11 +207,8 @@ class LabelSurfaces:
         cell (of one label's mesh, or all)."""
         if self.groups is None or len(self.groups[0]) <= 1:
             return 0
-        vts = np.empty(len(self.vertices) + 1, np.int64)
-        vt = np.empty(3 * len(self.triangles), np.int32)
-        if _vertex_triangles(self.triangles, len(self.triangles), len(self.vertices), vts, vt) < 0:
-            raise MemoryError("surface nets: out of memory")
-        pairs = _crossings(self.vertices, self.triangles, vts, vt, *self.groups)
+        vts, vt = incidence(self.vertices, self.triangles)
+        pairs = crossings(self.vertices, self.triangles, vts, vt, *self.groups)
         if label is None or not len(pairs):
             return int(len(pairs))
         k = self.index(label) + 1
@@ -325,32 +311,6 @@ def _mm(ptr, code, a, b):
 # The engine
 # ---------------------------------------------------------------------------
 
-def _volumes(V, T, dense, nlab, o=None):
-    """Per dense label (0 = other): signed volume of its triangles, triple
-    products taken about o (default: a vertex; near the mesh keeps digits)."""
-    if o is None:
-        o = V[len(V) // 2] if len(V) else np.zeros(3)
-    o = np.ascontiguousarray(o, dtype=np.float64)
-
-    def part(a, b):
-        out = np.zeros(nlab + 1)
-        _label_volumes(V, T, dense, o, a, b, out)
-        return out
-
-    # fixed chunks, summed in order: the same result on any number of threads
-    acc = np.zeros(nlab + 1)
-    for p in parallel(part, len(T), min_items=1 << 16, chunks=_CHUNKS):
-        acc += p
-    return acc / 6.0
-
-
-#: Rounds of the crossing guard (each puts back one ring more).
-GUARD_ROUNDS = 6
-#: Sums over the mesh are split into this many chunks whatever the thread count
-#: (the same floating-point result on any machine).
-_CHUNKS = 8
-#: Up to this many labels the volume system is a dense matrix (else scipy.sparse).
-_DENSE_MAX = 2048
 
 _TABLE: np.ndarray | None = None
 
@@ -365,213 +325,9 @@ def _cell_table() -> np.ndarray:
     return _TABLE
 
 
-def _volume_matrix_of(N, qlab, start, inc, vflag, nvs, nlab):
-    """The sparse (nlab+1)^2 matrix K of sn_volume_matrix (dV = K d), symmetric."""
-    from scipy.sparse import coo_matrix
-
-    def part(a, b):
-        cap = 4 * (nlab + 1) + 1024
-        while True:
-            key = np.empty(cap, np.int64)
-            val = np.empty(cap, np.float64)
-            n = _volume_matrix(N, qlab, start, inc, vflag, nlab, a, b, key, val, cap)
-            if n == -2:
-                raise MemoryError("surface nets: out of memory")
-            if n >= 0:
-                return key[:n], val[:n]
-            cap *= 4
-
-    parts = parallel(part, nvs, min_items=1 << 15, chunks=_CHUNKS)
-    key = np.concatenate([p[0] for p in parts])
-    val = np.concatenate([p[1] for p in parts])
-    m, l = key // (nlab + 1), key % (nlab + 1)
-    off = m != l
-    rows = np.concatenate([m, l[off]])
-    cols = np.concatenate([l, m[off]])
-    vals = np.concatenate([val, val[off]])
-    if nlab + 1 <= _DENSE_MAX:
-        K = np.bincount(rows * (nlab + 1) + cols, weights=vals, minlength=(nlab + 1) ** 2)
-        return K.reshape(nlab + 1, nlab + 1)
-    from scipy.sparse import coo_matrix
-
-    return coo_matrix((vals, (rows, cols)), shape=(nlab + 1, nlab + 1)).tocsr()
-
-
-def _solve_spd(K, b, rtol=1e-10, maxiter=None):
-    """x with K x = b for a small symmetric positive (semi)definite K (dense
-    or scipy.sparse): conjugate gradients with a Jacobi preconditioner, in
-    elementwise numpy only (a BLAS call - dot, matmul, solve - leaves
-    OpenBLAS threads spinning on the CPU for a while afterwards)."""
-    dense = isinstance(K, np.ndarray)
-    diag = np.diagonal(K) if dense else K.diagonal()
-    inv = np.where(diag > 0, 1.0 / np.where(diag > 0, diag, 1.0), 0.0)
-
-    def mul(p):
-        return (K * p).sum(axis=1) if dense else K @ p
-
-    x = np.zeros_like(b)
-    r = b.copy()
-    z = inv * r
-    p = z.copy()
-    rz = float((r * z).sum())
-    stop = rtol * float(np.sqrt((b * b).sum()))
-    for _ in range(maxiter or 4 * len(b) + 10):
-        if np.sqrt(float((r * r).sum())) <= stop:
-            break
-        q = mul(p)
-        pq = float((p * q).sum())
-        if pq <= 0:
-            break
-        alpha = rz / pq
-        x += alpha * p
-        r -= alpha * q
-        z = inv * r
-        rz, rz_old = float((r * z).sum()), rz
-        p = z + (rz / rz_old) * p
-    return x
-
-
-def _match_volumes(V, T, tl, quad, qlab, start, inc, vflag, nvs, nlab, target, counts, sign, dmax, place):
-    """Offsets per label (Newton steps on the linear map K) until each label
-    of at least MIN_MATCHED_VOXELS voxels has its voxel volume."""
-    active = np.flatnonzero(counts >= MIN_MATCHED_VOXELS) + 1
-    if not len(active):
-        return V, 0
-    nq = len(quad)
-    N = np.empty((nq, 3))
-    parallel(lambda a, b: _quad_areas(V, quad, a, b, N), nq, min_items=1 << 16)
-    K = _volume_matrix_of(N, qlab, start, inc, vflag, nvs, nlab)
-    K = K[np.ix_(active, active)] if isinstance(K, np.ndarray) else K[active][:, active].tocsr()
-    spare = np.empty_like(V)
-    steps = 0
-    for steps in range(1, VOLUME_STEPS + 1):
-        vol = _volumes(V, T, tl, nlab)
-        err = (target - vol)[active]
-        if np.all(np.abs(err) <= VOLUME_RTOL * target[active]):
-            steps -= 1
-            break
-        d = np.zeros(nlab + 1)
-        d[active] = sign * np.clip(_solve_spd(K, err), -dmax, dmax)
-        if steps > 1:
-            parallel(lambda a, b: _quad_areas(V, quad, a, b, N), nq, min_items=1 << 16)
-        parallel(lambda a, b: _offset(V, spare, N, qlab, start, inc, vflag, d, a, b), nvs, min_items=1 << 15)
-        spare[nvs:] = V[nvs:]
-        V, spare = spare, V
-        place(V)
-    return V, steps
-
-
-def _crossings(V, T, vts, vt, gs, gv):
-    """Crossing triangle pairs (K, 2) around the vertex groups (gs, gv)."""
-    ng = len(gs) - 1
-    if ng <= 0:
-        return np.zeros((0, 2), np.int32)
-
-    def part(a, b):
-        cap = 64
-        while True:
-            out = np.empty((cap, 2), np.int32)
-            n = _guard_pairs(V, T, len(T), vts, vt, gs, gv, a, b, out, cap)
-            if n < 0:
-                raise MemoryError("surface nets: out of memory")
-            if n <= cap:
-                return out[:n]
-            cap = n
-
-    pairs = np.concatenate(parallel(part, ng, min_items=1 << 10))
-    return np.unique(pairs, axis=0) if len(pairs) else pairs
-
-
-def _groups(keys: np.ndarray, verts: np.ndarray):
-    """CSR (starts, vertices) of vertices grouped by equal consecutive keys."""
-    if not len(verts):
-        return np.zeros(1, np.int64), np.zeros(0, np.int32)
-    cut = np.flatnonzero(np.diff(keys)) + 1
-    gs = np.concatenate([[0], cut, [len(verts)]]).astype(np.int64)
-    return gs, np.ascontiguousarray(verts, dtype=np.int32)
-
-
-def _cell_groups(nvs, nv, tv_anchor, vflag, vcell):
-    """The copies of each split cell and the extra vertices of each fat cell,
-    grouped per cell: (CSR starts, vertex ids)."""
-    copies = np.flatnonzero((vflag & 3) == 2)
-    verts = np.concatenate([copies, np.arange(nvs, nv)])
-    cells = vcell[np.concatenate([copies, tv_anchor]).astype(np.int64)].astype(np.int64)
-    keys = (cells[:, 0] * (1 << 21) + cells[:, 1]) * (1 << 21) + cells[:, 2]
-    order = np.argsort(keys, kind="stable")
-    return _groups(keys[order], verts[order])
-
-
-def _guard(V, T, nvs, tv_anchor, groups, raw_pos, M, tvec, place):
-    """Put back the unsmoothed positions where smoothing made sheets cross.
-
-    Split and fat cells are where sheets meet at a point or an edge;
-    smoothing moves each on its own and, rarely, through another. The
-    triangles on each split cell's copies, and on each fat cell's extra
-    vertices, are tested against each other; the vertices of crossing
-    triangles, and a ring around them growing each round, go back to their
-    extracted positions (which cannot cross: every 2x2x2 configuration is
-    checked), until none cross. Returns (V, rounds, vertices put back).
-    """
-    nv = len(V)
-    gs, gv = groups
-    if len(gs) <= 1:
-        return V, 0, 0
-    vts = np.empty(nv + 1, np.int64)
-    vt = np.empty(3 * len(T), np.int32)
-    if _vertex_triangles(T, len(T), nv, vts, vt) < 0:
+def _ok(ret: int) -> None:
+    if ret < 0:
         raise MemoryError("surface nets: out of memory")
-    aorder = np.argsort(tv_anchor, kind="stable")
-    anchors = tv_anchor[aorder]
-
-    def extras_of(verts):
-        """The extra vertices of the fat cells whose centres are among verts."""
-        a = np.searchsorted(anchors, verts, "left")
-        b = np.searchsorted(anchors, verts, "right")
-        n = b - a
-        if not n.sum():
-            return np.zeros(0, np.int64)
-        first = np.repeat(a - np.concatenate([[0], np.cumsum(n)[:-1]]), n)
-        return nvs + aorder[first + np.arange(int(n.sum()))]
-
-    def tris_of(verts):
-        """Triangles on any of the given vertices (through the incidence lists)."""
-        lo, hi = vts[verts], vts[verts + 1]
-        n = hi - lo
-        if not n.sum():
-            return np.zeros(0, np.int64)
-        first = np.repeat(lo - np.concatenate([[0], np.cumsum(n)[:-1]]), n)
-        return np.unique(vt[first + np.arange(int(n.sum()))])
-
-    def smoothing_ids(verts):
-        verts = np.where(verts >= nvs, tv_anchor[np.maximum(verts - nvs, 0)], verts)
-        return np.unique(verts[verts < nvs])
-
-    back = np.zeros(nvs, bool)
-    rounds = 0
-    for rounds in range(1, GUARD_ROUNDS + 1):
-        pairs = _crossings(V, T, vts, vt, gs, gv)
-        if not len(pairs):
-            return V, rounds - 1, int(back.sum())
-        hit = smoothing_ids(np.unique(T[pairs.ravel()].ravel()))
-        for _ in range(rounds):  # grow: one ring more each round
-            ring = T[tris_of(np.concatenate([hit, extras_of(hit)]))].ravel()
-            hit = np.union1d(hit, smoothing_ids(np.unique(ring)))
-        new = hit[~back[hit]]
-        back[hit] = True
-        p = raw_pos[new].astype(np.float64)
-        V[new] = p[:, :1] * M[:, 0] + p[:, 1:2] * M[:, 1] + p[:, 2:] * M[:, 2] + tvec  # (no BLAS call)
-        place(V)
-        # check again around the groups that touch a put-back vertex
-        near = np.zeros(nv, bool)
-        near[np.unique(T[tris_of(np.concatenate([new, extras_of(new)]))].ravel())] = True
-        sel = np.flatnonzero(np.add.reduceat(near[gv].astype(np.int64), gs[:-1]) > 0)
-        gs_new = np.concatenate([[0], np.cumsum(gs[sel + 1] - gs[sel])]).astype(np.int64)
-        gv = np.concatenate([gv[gs[k]:gs[k + 1]] for k in sel]).astype(np.int32) if len(sel) else gv[:0]
-        gs = gs_new
-        if len(gs) <= 1:
-            break
-    return V, rounds, int(back.sum())
 
 
 def _det3(m: np.ndarray) -> float:
@@ -641,11 +397,8 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
     row_nq = np.zeros(N0 * N1, np.int64)
     layer = np.zeros((N0, 5), np.int64)
 
-    def classify(a, b):
-        if _classify(ptr, code, n0, n1, n2, lut, lut_min, lut_size, tab, a, b, cellbyte, row_nv, row_nq, layer) < 0:
-            raise MemoryError("surface nets: out of memory")
-
-    parallel(classify, N0)
+    parallel(lambda a, b: _ok(_classify(ptr, code, n0, n1, n2, lut, lut_min, lut_size, tab, a, b, cellbyte, row_nv,
+                                        row_nq, layer)), N0)
     row_vbase = np.zeros(N0 * N1 + 1, np.int64)
     np.cumsum(row_nv, out=row_vbase[1:])
     row_qbase = np.zeros(N0 * N1 + 1, np.int64)
@@ -676,14 +429,10 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
     fat_x = np.empty(nfat, np.int64)
     fb = np.ascontiguousarray(fat_base[:-1])
 
-    def emit(a, b):
-        if _emit(ptr, code, n0, n1, n2, lut, lut_min, lut_size, tab, a, b, cellbyte, row_vbase, row_qbase, fb, nvs,
-                 pos, vcell, vflag, quad, qlab, qflag, fat_cell, fat_v, fat_gof, tv_anchor, tv_toward, tv_off,
-                 fat_qoff, fat_q, fat_x) < 0:
-            raise MemoryError("surface nets: out of memory")
-
-    parallel(emit, N0)
-    del cellbyte
+    parallel(lambda a, b: _ok(_emit(ptr, code, n0, n1, n2, lut, lut_min, lut_size, tab, a, b, cellbyte, row_vbase,
+                                    row_qbase, fb, nvs, pos, vcell, vflag, quad, qlab, qflag, fat_cell, fat_v, fat_gof,
+                                    tv_anchor, tv_toward, tv_off, fat_qoff, fat_q, fat_x)), N0)
+    cellbyte = row_vbase = row_qbase = row_nv = row_nq = None  # (one byte per cell: not needed any more)
     t_extract = time.perf_counter()
 
     # Smoothing graph and passes.
@@ -692,7 +441,7 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
     _incidence(quad, nq, nvs, start, inc)
     x = pos
     raw_pos = pos.copy() if not raw and smoothing_iterations > 0 else None
-    del pos
+    pos = None
     if not raw and smoothing_iterations > 0:
         scount = np.empty(nvs, np.uint8)
         nb = np.empty(len(inc), np.int32)
@@ -703,7 +452,7 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
             parallel(lambda a, b: _smooth_pass(x, y, start, scount, nb, vcell, vflag, w, BOX, a, b), nvs,
                      min_items=1 << 15)
             x, y = y, x
-        del y, nb, scount
+        y = nb = scount = None
     t_smooth = time.perf_counter()
 
     # World coordinates.
@@ -712,7 +461,7 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
     tvec = np.ascontiguousarray(A[:3, 3])
     V = np.empty((nvs + ntv, 3), np.float64)
     parallel(lambda a, b: _transform(x, V, M, tvec, a, b), nvs, min_items=1 << 16)
-    del x
+    x = None
 
     def place(V):
         if ntv:
@@ -737,11 +486,11 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
     target[1:] = sel_counts * abs(float(_det3(A[:3, :3])))
     sweeps = 0
     if not raw and preserve_volume and smoothing_iterations > 0 and nlab:
-        V, sweeps = _match_volumes(V, T, tl, quad, qlab, start, inc, vflag, nvs, nlab, target, sel_counts,
+        V, sweeps = match_volumes(V, T, tl, quad, qlab, start, inc, vflag, nvs, nlab, target, sel_counts,
                                    -1.0 if qflip else 1.0, MAX_OFFSET_VOXELS * float(volume.spacing.min()), place)
-    groups = _cell_groups(nvs, len(V), tv_anchor, vflag, vcell)
+    groups = cell_groups(nvs, len(V), tv_anchor, vflag, vcell)
     if raw_pos is not None:
-        V, rounds, back = _guard(V, T, nvs, tv_anchor, groups, raw_pos, M, tvec, place)
+        V, rounds, back = guard(V, T, nvs, tv_anchor, groups, raw_pos, M, tvec, place)
         stats.update(guard_rounds=rounds, guard_vertices=back)
     stats.update(volume_steps=sweeps, seconds_extract=round(t_extract - t_start, 4),
                  seconds_smooth=round(t_smooth - t_extract, 4),

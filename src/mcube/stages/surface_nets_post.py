@@ -1,0 +1,284 @@
+"""After the surface-nets pass: volume matching and the crossing guard.
+
+* **Volume matching.** Smoothing moves each label's volume a little (lambda|mu
+  keeps low frequencies, but specks, thin parts and ragged boundaries lose
+  or gain). Each selected label L gets an offset d_L along its surface
+  normals: a vertex moves by the area-weighted sum over its quads of
+  ``(d_front - d_back) N_q / sum |N_q|`` (background and unselected labels
+  have d = 0), so every shared vertex stays shared and two labels' common
+  boundary moves as one. The offsets solve the linear system ``K d =
+  voxel volume - mesh volume`` (K from the vertices' label area vectors,
+  conjugate gradients in plain numpy); two or three Newton steps match
+  every label of at least MIN_MATCHED_VOXELS voxels within VOLUME_RTOL
+  (specks smaller than that keep what smoothing made of them).
+* **Crossing guard.** Split and fat cells are where sheets meet at a point
+  or an edge; smoothing moves each sheet on its own and, rarely, through
+  another (a label one voxel thick pinched between two others). The
+  triangles on each such cell are tested against each other; around a
+  crossing the extracted positions come back, a ring wider each round,
+  until nothing crosses. The unsmoothed surface needs only this local test
+  (see :meth:`mcube.stages.surface_nets.LabelSurfaces.check`).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..native import F64, I32, I64, U8, i64, kernel, parallel
+from numpy.ctypeslib import ndpointer
+
+U16 = ndpointer(dtype=np.uint16, flags="C_CONTIGUOUS")
+
+#: Volume matching stops when every matched label is within this relative error.
+VOLUME_RTOL = 5e-3
+VOLUME_STEPS = 3
+#: Labels smaller than this (voxels) are not offset: specks that smoothing shrinks stay so.
+MIN_MATCHED_VOXELS = 64
+#: Rounds of the crossing guard (each puts back one ring more).
+GUARD_ROUNDS = 6
+#: Sums over the mesh are split into this many chunks whatever the thread count
+#: (the same floating-point result on any machine).
+_CHUNKS = 8
+#: Up to this many labels the volume system is a dense matrix (else scipy.sparse).
+_DENSE_MAX = 2048
+
+_label_volumes = kernel("sn_label_volumes", [F64, I32, U16, F64, i64, i64, F64])
+_quad_areas = kernel("sn_quad_areas", [F64, I32, i64, i64, F64])
+_volume_matrix = kernel("sn_volume_matrix", [F64, U16, I64, I32, U8, i64, i64, i64, I64, F64, i64], i64)
+_offset = kernel("sn_offset", [F64, F64, F64, U16, I64, I32, U8, F64, i64, i64])
+_vertex_triangles = kernel("sn_vertex_triangles", [I32, i64, i64, I64, I32], i64)
+_guard_pairs = kernel("sn_guard_pairs", [F64, I32, i64, I64, I32, I64, I32, i64, i64, I32, i64], i64)
+
+
+def volumes(V, T, dense, nlab, o=None):
+    """Per dense label (0 = other): signed volume of its triangles, triple
+    products taken about o (default: a vertex; near the mesh keeps digits)."""
+    if o is None:
+        o = V[len(V) // 2] if len(V) else np.zeros(3)
+    o = np.ascontiguousarray(o, dtype=np.float64)
+
+    def part(a, b):
+        out = np.zeros(nlab + 1)
+        _label_volumes(V, T, dense, o, a, b, out)
+        return out
+
+    # fixed chunks, summed in order: the same result on any number of threads
+    acc = np.zeros(nlab + 1)
+    for p in parallel(part, len(T), min_items=1 << 16, chunks=_CHUNKS):
+        acc += p
+    return acc / 6.0
+
+
+def _volume_matrix_of(N, qlab, start, inc, vflag, nvs, nlab):
+    """The (nlab+1)^2 matrix K of sn_volume_matrix (dV = K d), symmetric: dense
+    for up to _DENSE_MAX labels, else scipy.sparse."""
+
+    def part(a, b):
+        cap = 4 * (nlab + 1) + 1024
+        while True:
+            key = np.empty(cap, np.int64)
+            val = np.empty(cap, np.float64)
+            n = _volume_matrix(N, qlab, start, inc, vflag, nlab, a, b, key, val, cap)
+            if n == -2:
+                raise MemoryError("surface nets: out of memory")
+            if n >= 0:
+                return key[:n], val[:n]
+            cap *= 4
+
+    parts = parallel(part, nvs, min_items=1 << 15, chunks=_CHUNKS)
+    key = np.concatenate([p[0] for p in parts])
+    val = np.concatenate([p[1] for p in parts])
+    m, l = key // (nlab + 1), key % (nlab + 1)
+    off = m != l
+    rows = np.concatenate([m, l[off]])
+    cols = np.concatenate([l, m[off]])
+    vals = np.concatenate([val, val[off]])
+    if nlab + 1 <= _DENSE_MAX:
+        K = np.bincount(rows * (nlab + 1) + cols, weights=vals, minlength=(nlab + 1) ** 2)
+        return K.reshape(nlab + 1, nlab + 1)
+    from scipy.sparse import coo_matrix
+
+    return coo_matrix((vals, (rows, cols)), shape=(nlab + 1, nlab + 1)).tocsr()
+
+
+def _solve_spd(K, b, rtol=1e-10, maxiter=None):
+    """x with K x = b for a small symmetric positive (semi)definite K (dense
+    or scipy.sparse): conjugate gradients with a Jacobi preconditioner, in
+    elementwise numpy only (a BLAS call - dot, matmul, solve - leaves
+    OpenBLAS threads spinning on the CPU for a while afterwards)."""
+    dense = isinstance(K, np.ndarray)
+    diag = np.diagonal(K) if dense else K.diagonal()
+    inv = np.where(diag > 0, 1.0 / np.where(diag > 0, diag, 1.0), 0.0)
+
+    def mul(p):
+        return (K * p).sum(axis=1) if dense else K @ p
+
+    x = np.zeros_like(b)
+    r = b.copy()
+    z = inv * r
+    p = z.copy()
+    rz = float((r * z).sum())
+    stop = rtol * float(np.sqrt((b * b).sum()))
+    for _ in range(maxiter or 4 * len(b) + 10):
+        if np.sqrt(float((r * r).sum())) <= stop:
+            break
+        q = mul(p)
+        pq = float((p * q).sum())
+        if pq <= 0:
+            break
+        alpha = rz / pq
+        x += alpha * p
+        r -= alpha * q
+        z = inv * r
+        rz, rz_old = float((r * z).sum()), rz
+        p = z + (rz / rz_old) * p
+    return x
+
+
+def match_volumes(V, T, tl, quad, qlab, start, inc, vflag, nvs, nlab, target, counts, sign, dmax, place):
+    """Offsets per label (Newton steps on the linear map K) until each label
+    of at least MIN_MATCHED_VOXELS voxels has its voxel volume."""
+    active = np.flatnonzero(counts >= MIN_MATCHED_VOXELS) + 1
+    if not len(active):
+        return V, 0
+    nq = len(quad)
+    N = np.empty((nq, 3))
+    parallel(lambda a, b: _quad_areas(V, quad, a, b, N), nq, min_items=1 << 16)
+    K = _volume_matrix_of(N, qlab, start, inc, vflag, nvs, nlab)
+    K = K[np.ix_(active, active)] if isinstance(K, np.ndarray) else K[active][:, active].tocsr()
+    spare = np.empty_like(V)
+    steps = 0
+    for steps in range(1, VOLUME_STEPS + 1):
+        vol = volumes(V, T, tl, nlab)
+        err = (target - vol)[active]
+        if np.all(np.abs(err) <= VOLUME_RTOL * target[active]):
+            steps -= 1
+            break
+        d = np.zeros(nlab + 1)
+        d[active] = sign * np.clip(_solve_spd(K, err), -dmax, dmax)
+        if steps > 1:
+            parallel(lambda a, b: _quad_areas(V, quad, a, b, N), nq, min_items=1 << 16)
+        parallel(lambda a, b: _offset(V, spare, N, qlab, start, inc, vflag, d, a, b), nvs, min_items=1 << 15)
+        spare[nvs:] = V[nvs:]
+        V, spare = spare, V
+        place(V)
+    return V, steps
+
+
+def crossings(V, T, vts, vt, gs, gv):
+    """Crossing triangle pairs (K, 2) around the vertex groups (gs, gv)."""
+    ng = len(gs) - 1
+    if ng <= 0:
+        return np.zeros((0, 2), np.int32)
+
+    def part(a, b):
+        cap = 64
+        while True:
+            out = np.empty((cap, 2), np.int32)
+            n = _guard_pairs(V, T, len(T), vts, vt, gs, gv, a, b, out, cap)
+            if n < 0:
+                raise MemoryError("surface nets: out of memory")
+            if n <= cap:
+                return out[:n]
+            cap = n
+
+    pairs = np.concatenate(parallel(part, ng, min_items=1 << 10))
+    return np.unique(pairs, axis=0) if len(pairs) else pairs
+
+
+def _groups(keys: np.ndarray, verts: np.ndarray):
+    """CSR (starts, vertices) of vertices grouped by equal consecutive keys."""
+    if not len(verts):
+        return np.zeros(1, np.int64), np.zeros(0, np.int32)
+    cut = np.flatnonzero(np.diff(keys)) + 1
+    gs = np.concatenate([[0], cut, [len(verts)]]).astype(np.int64)
+    return gs, np.ascontiguousarray(verts, dtype=np.int32)
+
+
+def cell_groups(nvs, nv, tv_anchor, vflag, vcell):
+    """The copies of each split cell and the extra vertices of each fat cell,
+    grouped per cell: (CSR starts, vertex ids)."""
+    copies = np.flatnonzero((vflag & 3) == 2)
+    verts = np.concatenate([copies, np.arange(nvs, nv)])
+    cells = vcell[np.concatenate([copies, tv_anchor]).astype(np.int64)].astype(np.int64)
+    keys = (cells[:, 0] * (1 << 21) + cells[:, 1]) * (1 << 21) + cells[:, 2]
+    order = np.argsort(keys, kind="stable")
+    return _groups(keys[order], verts[order])
+
+
+def guard(V, T, nvs, tv_anchor, groups, raw_pos, M, tvec, place):
+    """Put back the unsmoothed positions where smoothing made sheets cross.
+
+    Split and fat cells are where sheets meet at a point or an edge;
+    smoothing moves each on its own and, rarely, through another. The
+    triangles on each split cell's copies, and on each fat cell's extra
+    vertices, are tested against each other; the vertices of crossing
+    triangles, and a ring around them growing each round, go back to their
+    extracted positions (which cannot cross: every 2x2x2 configuration is
+    checked), until none cross. Returns (V, rounds, vertices put back).
+    """
+    nv = len(V)
+    gs, gv = groups
+    if len(gs) <= 1:
+        return V, 0, 0
+    vts, vt = incidence(V, T)
+    aorder = np.argsort(tv_anchor, kind="stable")
+    anchors = tv_anchor[aorder]
+
+    def extras_of(verts):
+        """The extra vertices of the fat cells whose centres are among verts."""
+        a = np.searchsorted(anchors, verts, "left")
+        b = np.searchsorted(anchors, verts, "right")
+        n = b - a
+        if not n.sum():
+            return np.zeros(0, np.int64)
+        first = np.repeat(a - np.concatenate([[0], np.cumsum(n)[:-1]]), n)
+        return nvs + aorder[first + np.arange(int(n.sum()))]
+
+    def tris_of(verts):
+        """Triangles on any of the given vertices (through the incidence lists)."""
+        lo, hi = vts[verts], vts[verts + 1]
+        n = hi - lo
+        if not n.sum():
+            return np.zeros(0, np.int64)
+        first = np.repeat(lo - np.concatenate([[0], np.cumsum(n)[:-1]]), n)
+        return np.unique(vt[first + np.arange(int(n.sum()))])
+
+    def smoothing_ids(verts):
+        verts = np.where(verts >= nvs, tv_anchor[np.maximum(verts - nvs, 0)], verts)
+        return np.unique(verts[verts < nvs])
+
+    back = np.zeros(nvs, bool)
+    rounds = 0
+    for rounds in range(1, GUARD_ROUNDS + 1):
+        pairs = crossings(V, T, vts, vt, gs, gv)
+        if not len(pairs):
+            return V, rounds - 1, int(back.sum())
+        hit = smoothing_ids(np.unique(T[pairs.ravel()].ravel()))
+        for _ in range(rounds):  # grow: one ring more each round
+            ring = T[tris_of(np.concatenate([hit, extras_of(hit)]))].ravel()
+            hit = np.union1d(hit, smoothing_ids(np.unique(ring)))
+        new = hit[~back[hit]]
+        back[hit] = True
+        p = raw_pos[new].astype(np.float64)
+        V[new] = p[:, :1] * M[:, 0] + p[:, 1:2] * M[:, 1] + p[:, 2:] * M[:, 2] + tvec  # (no BLAS call)
+        place(V)
+        # check again around the groups that touch a put-back vertex
+        near = np.zeros(nv, bool)
+        near[np.unique(T[tris_of(np.concatenate([new, extras_of(new)]))].ravel())] = True
+        sel = np.flatnonzero(np.add.reduceat(near[gv].astype(np.int64), gs[:-1]) > 0)
+        gs_new = np.concatenate([[0], np.cumsum(gs[sel + 1] - gs[sel])]).astype(np.int64)
+        gv = np.concatenate([gv[gs[k]:gs[k + 1]] for k in sel]).astype(np.int32) if len(sel) else gv[:0]
+        gs = gs_new
+        if len(gs) <= 1:
+            break
+    return V, rounds, int(back.sum())
+
+
+
+def incidence(V, T):
+    """Vertex -> triangle incidence (CSR starts, triangle ids)."""
+    vts = np.empty(len(V) + 1, np.int64)
+    vt = np.empty(3 * len(T), np.int32)
+    if _vertex_triangles(T, len(T), len(V), vts, vt) < 0:
+        raise MemoryError("surface nets: out of memory")
+    return vts, vt
