@@ -243,7 +243,7 @@ def _triangles(mesh):
 def test_default_engine_is_fast_and_agrees_with_skimage():
     from mcube.options import ExtractOptions
 
-    assert ExtractOptions().engine == "fast"
+    assert ExtractOptions().scalar_engine() == "fast" and ExtractOptions().label_engine() == "surfacenets"
     vol = _volume(lambda xyz: P.ellipsoid_field(xyz, CENTER, (20.0, 13.0, 9.0)), (60, 50, 40), GRIDS[2])
     fast, sk = extract_surface(vol), extract_surface(vol, engine="skimage")
     _closed_manifold(fast)

@@ -114,10 +114,10 @@ KeepLargest = Annotated[Optional[bool], typer.Option(
     "--keep-largest/--keep-all", help="Keep only the largest part / keep every part. Default: keep all.")]
 MinVolume = Annotated[Optional[float], typer.Option("--min-volume", help="Drop parts smaller than this (mm³). Default 0.")]
 Smooth = Annotated[Optional[int], typer.Option(
-    "--smooth", help="Taubin iterations, one lambda and one mu pass each (0 = off). Default 15; 0 for label maps.")]
+    "--smooth", help="Taubin iterations, one lambda and one mu pass each (0 = off). Default 15; label maps: 8 of surface nets' constrained smoothing (0 after per-label marching cubes).")]
 PassBand = Annotated[Optional[float], typer.Option("--pass-band", help="Taubin pass-band k_pb. Default 0.1.")]
 Decimate = Annotated[Optional[float], typer.Option(
-    "--decimate", help="Fraction of faces removed, 0-1 (0 = off). Default 0.5.")]
+    "--decimate", help="Fraction of faces removed, 0-1 (0 = off). Default 0.5; 0 for label maps (surface nets), whose neighbouring labels then share their boundary vertices.")]
 TargetFaces = Annotated[Optional[int], typer.Option("--target-faces", help="Decimate to about this many faces instead.")]
 MaxError = Annotated[Optional[float], typer.Option(
     "--max-error", help="Keep the decimated surface within MM of its input (two-sided; decimation stops at features and is undone locally where it would exceed). Default off.")]
@@ -125,7 +125,7 @@ Raw = Annotated[Optional[bool], typer.Option("--raw", help="Plain marching cubes
 FillHoles = Annotated[Optional[bool], typer.Option("--fill-holes", help="Fill internal cavities before extraction.")]
 Hollow = Annotated[Optional[float], typer.Option("--hollow", help="Hollow to this wall thickness (mm). Default off.")]
 MaskSmooth = Annotated[Optional[float], typer.Option(
-    "--mask-smooth", help="Label maps: Gaussian sigma (mm) on each mask. Default one voxel.")]
+    "--mask-smooth", help="Label maps meshed by marching cubes (--engine fast|skimage): Gaussian sigma (mm) on each mask. Default one voxel.")]
 Space = Annotated[Optional[str], typer.Option("--space", help="lps|ras: coordinates of the written mesh. Default lps.")]
 Center = Annotated[Optional[bool], typer.Option(
     "--center", help="Move the mesh to the print-bed origin (centre x/y, base at z = 0).")]
@@ -134,7 +134,7 @@ Strict = Annotated[Optional[bool], typer.Option(
 Normals = Annotated[Optional[str], typer.Option(
     "--normals", help="mesh|gradient|none: vertex normals of PLY/OBJ/GLB outputs. Default mesh.")]
 Engine = Annotated[Optional[str], typer.Option(
-    "--engine", help="fast|skimage: mcube's marching cubes or scikit-image's Lewiner. Default fast.")]
+    "--engine", help="fast|skimage|surfacenets: mcube's marching cubes, scikit-image's Lewiner, or multi-label surface nets. Default: surfacenets for label maps (one pass, shared boundaries), fast otherwise.")]
 Series = Annotated[Optional[str], typer.Option(
     "--series", help="DICOM SeriesInstanceUID when a folder holds several (see `mcube info`). "
     "Default: the one with most slices.")]

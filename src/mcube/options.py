@@ -13,6 +13,8 @@ from .errors import UsageError
 #: Default mesh post-processing, chosen by measurement (see README "Defaults").
 DEFAULT_SMOOTH = 15
 DEFAULT_DECIMATE = 0.5
+#: Engines: marching cubes (mcube's, scikit-image's) and multi-label surface nets.
+ENGINES = ("fast", "skimage", "surfacenets")
 
 
 @dataclass
@@ -38,12 +40,16 @@ class ExtractOptions:
     keep_largest: bool = False
     min_volume_mm3: float = 0.0
     # Taubin iterations (one = a lambda and a mu pass). None = automatic: 15 for
-    # scans and masks; 0 for label maps, whose masks are already smoothed by
-    # the Gaussian + volume-matched level (Taubin on top shrinks thin labels
-    # such as ribs by 2-15 %, measured on TotalSegmentator's example).
+    # scans and masks; for label maps the surface-nets engine's own constrained
+    # smoothing (8), and none after per-label marching cubes, whose masks are
+    # already smoothed by the Gaussian + volume-matched level (Taubin on top
+    # shrinks thin labels such as ribs by 2-15 %, measured on TotalSegmentator's example).
     smooth: int | None = None
     pass_band: float = 0.1
-    decimate: float = DEFAULT_DECIMATE  # fraction of faces removed (VTK TargetReduction)
+    # Fraction of faces removed (VTK TargetReduction). None = automatic: 0.5,
+    # except 0 for label maps meshed by surface nets, whose neighbouring labels
+    # share their boundary vertices (decimating each label on its own would not).
+    decimate: float | None = None
     target_faces: int | None = None
     max_error_mm: float | None = None
     raw: bool = False  # plain marching cubes: no cleanup, smoothing, decimation
@@ -52,7 +58,10 @@ class ExtractOptions:
     center: bool = False
     strict: bool = False
     normals: str = "mesh"  # "mesh" | "gradient" | "none"
-    engine: str = "fast"  # mcube's numba marching cubes; "skimage" for scikit-image's Lewiner
+    # None = automatic: "surfacenets" for label maps (one pass, shared
+    # boundaries), "fast" (mcube's marching cubes) for scans and masks;
+    # "skimage" for scikit-image's Lewiner marching cubes.
+    engine: str | None = None
     deviation: bool = True  # report max/mean deviation from the raw surface
 
     @classmethod
@@ -76,7 +85,7 @@ class ExtractOptions:
     def validate(self) -> None:
         if self.inside not in (None, "above", "below"):
             raise UsageError(f"--inside must be 'above' or 'below', got {self.inside!r}")
-        if not 0.0 <= self.decimate < 1.0:
+        if self.decimate is not None and not 0.0 <= self.decimate < 1.0:
             raise UsageError(f"--decimate must be in [0, 1) (fraction of faces removed), got {self.decimate}")
         if self.smooth is not None and self.smooth < 0:
             raise UsageError(f"--smooth must be >= 0, got {self.smooth}")
@@ -93,13 +102,44 @@ class ExtractOptions:
         self.space = self.space.upper()
         if self.normals not in ("mesh", "gradient", "none"):
             raise UsageError(f"--normals must be mesh, gradient or none, got {self.normals!r}")
-        if self.engine not in ("skimage", "fast"):
-            raise UsageError(f"--engine must be skimage or fast, got {self.engine!r}")
+        if self.engine is not None and self.engine not in ENGINES:
+            raise UsageError(f"--engine must be {', '.join(ENGINES[:-1])} or {ENGINES[-1]}, got {self.engine!r}")
+        if self.engine == "surfacenets" and (self.fill_holes or self.hollow_mm):
+            raise UsageError("--fill-holes and --hollow turn each label into a mask meshed by marching cubes; "
+                             "drop --engine surfacenets (or use --engine fast)")
+
+    def label_engine(self) -> str:
+        """The engine for a label map's labels: surface nets unless marching cubes is asked for
+        (or needed: --fill-holes and --hollow work on per-label masks)."""
+        if self.engine is not None:
+            return self.engine
+        return "fast" if (self.fill_holes or self.hollow_mm) else "surfacenets"
+
+    def scalar_engine(self) -> str:
+        """The engine for a scan or a mask (an isosurface): marching cubes."""
+        if self.engine == "surfacenets":
+            raise UsageError("--engine surfacenets meshes label maps; this input is an image to threshold "
+                             "(for a 0/1 mask, add --kind labels)")
+        return self.engine or "fast"
 
     def smooth_iterations(self, label_map: bool) -> int:
+        """Taubin iterations after extraction (none after surface nets, which smooths as it extracts)."""
+        if label_map and self.label_engine() == "surfacenets":
+            return 0
         if self.smooth is not None:
             return int(self.smooth)
         return 0 if label_map else DEFAULT_SMOOTH
+
+    def reduction(self, label_map: bool) -> float:
+        """Fraction of faces the decimation removes."""
+        if self.decimate is not None:
+            return float(self.decimate)
+        return 0.0 if label_map and self.label_engine() == "surfacenets" else DEFAULT_DECIMATE
+
+    def keeps_shared_boundaries(self) -> bool:
+        """Whether a label map's meshes keep the vertices neighbouring labels share."""
+        return self.label_engine() == "surfacenets" and (
+            self.raw or (self.reduction(True) == 0 and not self.target_faces and not self.max_error_mm))
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -109,11 +109,15 @@ def process_mesh(mesh: Mesh, opts: ExtractOptions, *, label_map: bool = False) -
     reference = mesh
     iterations = opts.smooth_iterations(label_map)
     decimation = None
-    if opts.decimate > 0 or opts.target_faces or opts.max_error_mm:
-        decimation = {"reduction": opts.decimate, "target_faces": opts.target_faces,
+    reduction = opts.reduction(label_map)
+    if reduction > 0 or opts.target_faces or opts.max_error_mm:
+        decimation = {"reduction": reduction, "target_faces": opts.target_faces,
                       "max_error_mm": opts.max_error_mm}
     if iterations <= 0 and decimation is None:
         return Processed(mesh, stages, warnings, reference)
+    if label_map and decimation is not None and opts.label_engine() == "surfacenets":
+        warnings.append("decimated on its own: this label no longer shares its boundary vertices with its "
+                        "neighbours (--decimate 0 keeps them shared)")
     from .stages.guard import smooth_and_decimate
 
     step("smoothing and decimating" if iterations and decimation else "smoothing" if iterations else "decimating")
@@ -142,9 +146,10 @@ def mesh_one(target: Target, opts: ExtractOptions, *, release: bool = False, nor
 
     vol = target.volume
     stages: list[dict] = []
+    engine = opts.label_engine() if target.label is not None else opts.scalar_engine()
     iso, inside = (0.5, "above") if target.label is not None else resolve_iso(vol, target.iso, target.inside)
     if opts.fill_holes or opts.hollow_mm:
-        vol, iso, inside, vstages = _volume_stages(vol, iso, inside, target.label, opts)
+        vol, iso, inside, vstages = _volume_stages(vol, iso, inside, target.label, opts, engine)
         stages += vstages
         label = None
     else:
@@ -152,7 +157,9 @@ def mesh_one(target: Target, opts: ExtractOptions, *, release: bool = False, nor
     voxels = None if opts.hollow_mm else inside_voxel_count(vol, iso, inside, label)
     t0 = time.perf_counter()
     step(f"extracting {target.name}" if target.name else "extracting the surface")
-    raw = extract_surface(vol, iso, inside=inside, label=label, engine=opts.engine)
+    if engine == "surfacenets":  # one label of a label map, without the others
+        return mesh_labels(vol, [target], opts, normals=normals)[0]
+    raw = extract_surface(vol, iso, inside=inside, label=label, engine=engine)
     stages.append(stage_record("extract", t0, raw))
     field = None
     if opts.normals == "gradient" and normals:
@@ -197,16 +204,24 @@ def _hollow_report(res: Result, raw: Mesh) -> None:
 
 
 def mesh_labels(volume: Volume, targets: list[Target], opts: ExtractOptions, *, normals: bool = True) -> list[Result]:
-    """All labels of one label map: one locating pass, per-label crops, parallel extraction."""
-    from .stages.labels_extract import extract_labels
+    """All selected labels of one label map.
 
+    Surface nets (the default): one pass makes every label's surface, with
+    the boundary between two labels shared exactly. Marching cubes
+    (``--engine fast|skimage``): one locating pass, then per-label crops.
+    """
+    engine = opts.label_engine()
+    if engine == "surfacenets":
+        return _mesh_labels_surface_nets(volume, targets, opts, normals=normals)
     if opts.fill_holes or opts.hollow_mm:
         return [mesh_one(t, opts, normals=normals) for t in targets]  # mask-level stages work per label
+    from .stages.labels_extract import extract_labels
+
     by_label = {t.label: t for t in targets}
     t0 = time.perf_counter()
     sigma = 0.0 if opts.raw else opts.mask_smooth_mm
     found = extract_labels(volume, list(by_label), smooth_mask_sigma_mm=sigma, preserve_volume=not opts.raw,
-                           engine=opts.engine)
+                           engine=engine)
     per_label_s = (time.perf_counter() - t0) / max(len(found), 1)
     results = []
     for lm in found:
@@ -220,6 +235,48 @@ def mesh_labels(volume: Volume, targets: list[Target], opts: ExtractOptions, *, 
     return results
 
 
+def _mesh_labels_surface_nets(volume: Volume, targets: list[Target], opts: ExtractOptions, *,
+                              normals: bool) -> list[Result]:
+    """Every target label's surface from one surface-nets pass, each then cleaned, (decimated,) checked and measured.
+
+    An unsmoothed surface (``--raw``) gets the surface-nets check (topology
+    plus the local crossing test where sheets meet, see
+    :meth:`~mcube.stages.surface_nets.LabelSurfaces.check`) instead of the
+    full self-intersection test, which could not find anything else.
+    """
+    from .stages.surface_nets import DEFAULT_ITERATIONS, label_surfaces
+
+    step(f"meshing {len(targets)} label{'s' if len(targets) != 1 else ''} (surface nets)")
+    t0 = time.perf_counter()
+    iterations = DEFAULT_ITERATIONS if opts.smooth is None else int(opts.smooth)
+    surfaces = label_surfaces(volume, [t.label for t in targets], raw=opts.raw, smoothing_iterations=iterations,
+                              pass_band=opts.pass_band)
+    per_label_s = (time.perf_counter() - t0) / max(len(targets), 1)
+    present = {int(v) for v in surfaces.labels}
+    results = []
+    for tgt in targets:
+        if int(tgt.label) not in present:
+            from .stages.extract import label_absent
+
+            error = label_absent(volume, int(tgt.label))
+            if len(targets) == 1:
+                raise error
+            results.append(Result(Mesh(np.zeros((0, 3)), np.zeros((0, 3))),
+                                  {"label": tgt.label, "name": tgt.name, "error": str(error)}))
+            continue
+        mesh = surfaces.mesh(int(tgt.label))
+        stage = {"name": "extract", "seconds": round(per_label_s, 4), "faces": mesh.n_faces,
+                 "volume_mm3": _signed_volume(mesh), "engine": "surfacenets",
+                 "smoothing_iterations": 0 if surfaces.raw else iterations}
+        check = surfaces.check(int(tgt.label)) if surfaces.raw else None
+        res = finish_mesh(mesh, [stage], opts, target=tgt, iso=0.5, inside="above",
+                          voxel_volume_mm3=surfaces.voxel_volume_mm3(int(tgt.label)), normals_field=None,
+                          label_map=True, normals=normals, check=check)
+        res.report["voxel_count"] = int(surfaces.voxel_counts[surfaces.index(tgt.label)])
+        results.append(res)
+    return results
+
+
 def _signed_volume(mesh: Mesh) -> float:
     from .mesh.measure import signed_volume
 
@@ -228,13 +285,19 @@ def _signed_volume(mesh: Mesh) -> float:
 
 def finish_mesh(raw: Mesh, stages: list[dict], opts: ExtractOptions, *, target: Target, iso: float, inside: str,
                 voxel_volume_mm3: float | None, normals_field: Volume | None, label_map: bool = False,
-                normals: bool = True) -> Result:
-    """Post-process an extracted surface, then validate, measure and build its report entry."""
+                normals: bool = True, check=None) -> Result:
+    """Post-process an extracted surface, then validate, measure and build its report entry.
+
+    ``check``: the caller's print-readiness check of ``raw``, used when no
+    post-processing stage changes the mesh (else the mesh is checked here).
+    """
     from .mesh.check import check_mesh
     from .mesh.measure import measure
 
     done = process_mesh(raw, opts, label_map=label_map)
     mesh, post, warnings, reference, chk = done.mesh, done.stages, done.warnings, done.reference, done.check
+    if chk is None and check is not None and mesh is raw:
+        chk = check
     stages = stages + post
     shown = target.label if target.label is not None else target.report_label
     mesh = mesh.copy_with(label=shown, name=target.name, color=target.color)
@@ -259,7 +322,7 @@ def finish_mesh(raw: Mesh, stages: list[dict], opts: ExtractOptions, *, target: 
     rep["self_intersections"] = getattr(chk, "self_intersections", None)
     stages.append({"name": "validate", "seconds": round(time.perf_counter() - t0, 4), "faces": mesh.n_faces,
                    "volume_mm3": rep["volume_mm3"]})
-    if opts.deviation and reference is not mesh:
+    if opts.deviation and post and reference is not mesh:  # (no stage ran: the deviation is 0 by definition)
         from .mesh.deviation import surface_deviation
 
         t0 = time.perf_counter()
@@ -305,7 +368,7 @@ def as_written(mesh: Mesh) -> tuple[Mesh, bool]:
     return rounded, bool(worse)
 
 
-def _volume_stages(vol: Volume, iso, inside, label, opts):
+def _volume_stages(vol: Volume, iso, inside, label, opts, engine):
     """Mask-level stages: cavity filling and hollowing turn the target into a 0/1 mask."""
     stages = []
     if label is not None:
@@ -322,7 +385,7 @@ def _volume_stages(vol: Volume, iso, inside, label, opts):
         from .stages.hollow import hollow
 
         t0 = time.perf_counter()
-        vol = hollow(vol, opts.hollow_mm, level=iso, inside=inside, engine=opts.engine)
+        vol = hollow(vol, opts.hollow_mm, level=iso, inside=inside, engine=engine)
         iso, inside = 0.5, "above"
         stages.append({"name": "hollow", "seconds": round(time.perf_counter() - t0, 4)})
     return vol, iso, inside, stages

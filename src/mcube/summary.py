@@ -8,10 +8,14 @@ MAX_LINES = 10
 
 
 def _deviation(r: dict) -> str:
-    """What the deviation figures are, said with them (the report's is against the marching-cubes
-    surface, smoothing included; an error bound is the decimation's own, against its input)."""
+    """What the deviation figures are, said with them (the report's is against the extracted
+    surface, smoothing included; an error bound is the decimation's own, against its input).
+    Nothing when no mesh stage changed the extracted surface."""
     dev = r.get("max_deviation_mm")
-    out = f", at most {dev:.2f} mm from the marching-cubes surface" if isinstance(dev, (int, float)) else ""
+    stages = r.get("stages", [])
+    changed = any(s.get("name") not in ("extract", "validate", "deviation") for s in stages)
+    extracted = "surface-nets" if stages and stages[0].get("engine") == "surfacenets" else "marching-cubes"
+    out = f", at most {dev:.2f} mm from the {extracted} surface" if isinstance(dev, (int, float)) and changed else ""
     bound = (r.get("options") or {}).get("max_error_mm")
     dec = next((s for s in r.get("stages", []) if s.get("name") == "decimate"), None)
     if bound and dec is not None and dec.get("max_error_mm") is not None:

@@ -184,8 +184,7 @@ def extract_surface(
         label = int(label)
         mask = data == label
         if not mask.any():
-            present = np.unique(data[data != 0])[:20] if data.size < 50_000_000 else "…"
-            raise EmptyResultError(f"label {label} is not present; labels found: {_fmt_labels(present)}; pick one of those")
+            raise label_absent(volume, label)
         vol = volume.with_data(mask.view(np.uint8), kind="mask")
         mesh = extract_surface(vol, 0.5, inside="above", engine=engine)
         mesh.label = label
@@ -284,6 +283,13 @@ def _padded(crop: np.ndarray, pad) -> np.ndarray:
 def _fmt(v) -> str:
     v = float(v)
     return f"{v:.0f}" if v.is_integer() else f"{v:.4g}"
+
+
+def label_absent(volume: Volume, label: int) -> EmptyResultError:
+    """The error for a label the map does not hold, listing (up to 20 of) those it does."""
+    data = volume.data
+    present = np.unique(data[data != 0])[:20] if data.size < 50_000_000 else "…"
+    return EmptyResultError(f"label {label} is not present; labels found: {_fmt_labels(present)}; pick one of those")
 
 
 def _fmt_labels(vals) -> str:
