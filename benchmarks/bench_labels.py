@@ -24,9 +24,10 @@ Three measurements, in one run:
 3. **The whole command** on the atlas as a ``.nii.gz``, each run a fresh
    process, alternating: a VTK script (import vtk, load with nibabel,
    ``vtkSurfaceNets3D``, write one ``.vtp``) against ``mcube extract
-   ATLAS.nii.gz --labels all -o out/ --engine surfacenets`` (every structure
-   written, checked, reported; with mcube's default 50 % decimation and
-   with ``--decimate 0``, which does what the VTK script does).
+   ATLAS.nii.gz --labels all -o out/`` (surface nets, every structure
+   written as its own STL, checked and reported), and, for reference,
+   ``--engine fast`` (per-label marching cubes on Gaussian-smoothed masks,
+   decimated by half).
 
 Run:  PYTHONPATH=src python benchmarks/bench_labels.py [--repeat 5] [--only big atlas] [--skip-command]
 """
@@ -292,11 +293,10 @@ def whole_command(atlas: np.ndarray, repeat: int, tmp: str) -> dict:
     env = dict(os.environ, PYTHONPATH=src + os.pathsep + os.environ.get("PYTHONPATH", ""))
     cmds = {
         "vtk script": [sys.executable, script, nii, os.path.join(tmp, "out.vtp")],
-        "mcube extract (defaults)": [sys.executable, "-m", "mcube", "extract", nii, "--labels", "all",
-                                     "-o", os.path.join(tmp, "out_a") + "/", "--engine", "surfacenets", "--overwrite"],
-        "mcube extract --decimate 0": [sys.executable, "-m", "mcube", "extract", nii, "--labels", "all",
-                                       "-o", os.path.join(tmp, "out_b") + "/", "--engine", "surfacenets",
-                                       "--decimate", "0", "--overwrite"],
+        "mcube extract (defaults: surface nets)": [sys.executable, "-m", "mcube", "extract", nii, "--labels", "all",
+                                                   "-o", os.path.join(tmp, "out_a") + "/", "--overwrite"],
+        "mcube extract --engine fast": [sys.executable, "-m", "mcube", "extract", nii, "--labels", "all",
+                                        "-o", os.path.join(tmp, "out_b") + "/", "--engine", "fast", "--overwrite"],
     }
     for cmd in cmds.values():  # warm-up: OS caches, any on-disk compilation cache
         _child_run(cmd, env)
@@ -308,7 +308,7 @@ def whole_command(atlas: np.ndarray, repeat: int, tmp: str) -> dict:
     out = {}
     for k, v in rows.items():
         out[k] = {"wall": statistics.median(x[0] for x in v), "cpu": statistics.median(x[1] for x in v)}
-    rep = json.load(open(os.path.join(tmp, "out_b", "atlas.json")))
+    rep = json.load(open(os.path.join(tmp, "out_a", "atlas.json")))
     out["print_ready"] = all(lab.get("print_ready") for lab in rep["labels"])
     out["structures"] = len(rep["labels"])
     return out
@@ -358,10 +358,10 @@ def main(argv=None):
         if not args.skip_command and "atlas" in maps:
             res = whole_command(maps["atlas"], args.repeat, tmp)
             ref = res["vtk script"]
-            print(f"\n{'whole command, atlas, fresh processes':<40} {'wall':>7} {'cpu':>7} {'x VTK wall':>11} {'x cpu':>6}")
-            for k in ("vtk script", "mcube extract (defaults)", "mcube extract --decimate 0"):
+            print(f"\n{'whole command, atlas, fresh processes':<44} {'wall':>7} {'cpu':>7} {'x VTK wall':>11} {'x cpu':>6}")
+            for k in ("vtk script", "mcube extract (defaults: surface nets)", "mcube extract --engine fast"):
                 r = res[k]
-                print(f"{k:<40} {r['wall']:7.2f} {r['cpu']:7.2f} {r['wall'] / ref['wall']:11.2f} {r['cpu'] / ref['cpu']:6.2f}")
+                print(f"{k:<44} {r['wall']:7.2f} {r['cpu']:7.2f} {r['wall'] / ref['wall']:11.2f} {r['cpu'] / ref['cpu']:6.2f}")
             print(f"({res['structures']} structures, all print-ready: {res['print_ready']})")
 
 

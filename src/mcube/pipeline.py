@@ -17,6 +17,7 @@ import numpy as np
 from .errors import EmptyResultError
 from .model import Mesh, Volume
 from .options import ExtractOptions
+from .native import each
 from .progress import step
 
 log = logging.getLogger("mcube")
@@ -253,17 +254,18 @@ def _mesh_labels_surface_nets(volume: Volume, targets: list[Target], opts: Extra
                               pass_band=opts.pass_band)
     per_label_s = (time.perf_counter() - t0) / max(len(targets), 1)
     present = {int(v) for v in surfaces.labels}
-    results = []
     for tgt in targets:
+        if int(tgt.label) not in present and len(targets) == 1:
+            from .stages.extract import label_absent
+
+            raise label_absent(volume, int(tgt.label))
+
+    def finish(tgt: Target) -> Result:
         if int(tgt.label) not in present:
             from .stages.extract import label_absent
 
-            error = label_absent(volume, int(tgt.label))
-            if len(targets) == 1:
-                raise error
-            results.append(Result(Mesh(np.zeros((0, 3)), np.zeros((0, 3))),
-                                  {"label": tgt.label, "name": tgt.name, "error": str(error)}))
-            continue
+            return Result(Mesh(np.zeros((0, 3)), np.zeros((0, 3))),
+                          {"label": tgt.label, "name": tgt.name, "error": str(label_absent(volume, int(tgt.label)))})
         mesh = surfaces.mesh(int(tgt.label))
         stage = {"name": "extract", "seconds": round(per_label_s, 4), "faces": mesh.n_faces,
                  "volume_mm3": _signed_volume(mesh), "engine": "surfacenets",
@@ -273,8 +275,11 @@ def _mesh_labels_surface_nets(volume: Volume, targets: list[Target], opts: Extra
                           voxel_volume_mm3=surfaces.voxel_volume_mm3(int(tgt.label)), normals_field=None,
                           label_map=True, normals=normals, check=check)
         res.report["voxel_count"] = int(surfaces.voxel_counts[surfaces.index(tgt.label)])
-        results.append(res)
-    return results
+        return res
+
+    step("checking and measuring each structure")
+    return each(finish, targets,
+                cost=lambda t: surfaces.n_faces(int(t.label)) if int(t.label) in present else 0)
 
 
 def _signed_volume(mesh: Mesh) -> float:
@@ -352,7 +357,7 @@ def as_written(mesh: Mesh) -> tuple[Mesh, bool]:
     (readers merge coincident vertices). Text formats write float32 values
     with all their digits, so they read back the same.
     """
-    from .mesh.topology import degenerate_faces
+    from .mesh.topology import canonical_vertex_ids, degenerate_faces
 
     v32 = mesh.vertices.astype(np.float32).astype(np.float64)
     if np.array_equal(v32, mesh.vertices):
@@ -361,10 +366,18 @@ def as_written(mesh: Mesh) -> tuple[Mesh, bool]:
     f = mesh.faces
     if f.size == 0:
         return rounded, False
-    worse = np.count_nonzero(degenerate_faces(v32, f)) > np.count_nonzero(degenerate_faces(mesh.vertices, f))
+    d32 = np.count_nonzero(degenerate_faces(v32, f))
+    worse = d32 > 0 and d32 > np.count_nonzero(degenerate_faces(mesh.vertices, f))
     if not worse:
-        used = np.unique(f)
-        worse = len(np.unique(v32[used], axis=0)) < len(np.unique(mesh.vertices[used], axis=0))
+        used = np.zeros(len(v32), bool)
+        used[f.ravel()] = True
+        v64 = mesh.vertices if used.all() else mesh.vertices[used]
+        v32u = v32 if used.all() else v32[used]
+
+        def coincident(v):
+            return np.count_nonzero(canonical_vertex_ids(v) != np.arange(len(v)))
+
+        worse = coincident(v32u) > coincident(v64)
     return rounded, bool(worse)
 
 

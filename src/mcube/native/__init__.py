@@ -30,7 +30,7 @@ from numpy.ctypeslib import ndpointer
 
 from ..errors import McubeError
 
-__all__ = ["F64", "I64", "I32", "U8", "f64", "i64", "kernel", "parallel", "threads", "set_threads", "library"]
+__all__ = ["F64", "I64", "I32", "U8", "f64", "i64", "kernel", "parallel", "each", "threads", "set_threads", "library"]
 
 
 class KernelsMissing(McubeError):
@@ -168,3 +168,22 @@ def parallel(fn, n_items: int, *, min_items: int = 1, chunks: int | None = None)
     futures = [pool.submit(fn, a, b) for a, b in ranges[1:]]
     first = fn(*ranges[0])
     return [first] + [f.result() for f in futures]
+
+
+def each(fn, items: list, *, cost=None) -> list:
+    """``[fn(item) for item in items]`` on :func:`threads` threads, results in order.
+
+    For many independent pieces of work of uneven size (the structures of a
+    label map): each thread takes the next item as it finishes one, the
+    costliest first when ``cost(item)`` is given, and kernels called inside
+    run serially in their thread (the items are the parallelism). The first
+    exception raised is raised here, after the running items finish.
+    """
+    n = min(threads(), len(items))
+    if n <= 1 or getattr(_IN_POOL, "active", False):
+        return [fn(x) for x in items]
+    order = sorted(range(len(items)), key=lambda i: -cost(items[i])) if cost is not None else list(range(len(items)))
+    with ThreadPoolExecutor(max_workers=n, thread_name_prefix="mcube-each", initializer=_mark_pool_thread) as pool:
+        futures = {i: pool.submit(fn, items[i]) for i in order}
+        return [futures[i].result() for i in range(len(items))]
+

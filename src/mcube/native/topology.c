@@ -256,6 +256,16 @@ MC_EXPORT i64 topo_grow(u8 *region, const i64 *F, i64 m, i64 rings)
     return 0;
 }
 
+static inline uint64_t fmix64(uint64_t h)
+{
+    h ^= h >> 33;
+    h *= 0xFF51AFD7ED558CCDULL;
+    h ^= h >> 33;
+    h *= 0xC4CEB9FE1A85EC53ULL;
+    h ^= h >> 33;
+    return h;
+}
+
 static inline uint64_t bits_of(double x)
 {
     uint64_t u;
@@ -280,9 +290,12 @@ MC_EXPORT i64 topo_canonical_ids(const double *V, i64 n, i64 *out)
     const uint64_t mask = (uint64_t)(cap - 1);
     for (i64 i = 0; i < n; i++) {
         const double *p = V + 3 * i;
-        uint64_t h = (bits_of(p[0]) * 0x9E3779B97F4A7C15ULL) ^ (bits_of(p[1]) * 0xC2B2AE3D27D4EB4FULL)
-                     ^ (bits_of(p[2]) * 0x165667B19E3779F9ULL);
-        h ^= h >> 31;
+        /* Coordinates on a grid (voxel corners, float32 values) have long runs
+         * of zero low bits; a multiply alone leaves the slot's low bits zero and
+         * linear probing degrades to quadratic time on raw surface-nets meshes,
+         * so each coordinate goes through MurmurHash3's 64-bit finaliser, which
+         * makes every output bit depend on every input bit. */
+        uint64_t h = fmix64(fmix64(fmix64(bits_of(p[0])) ^ bits_of(p[1])) ^ bits_of(p[2]));
         uint64_t slot = h & mask;
         i64 rep = i;
         for (;;) {

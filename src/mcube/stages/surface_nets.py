@@ -129,6 +129,8 @@ class LabelSurfaces:
     groups: tuple | None = field(default=None, repr=False)
     _lists: tuple | None = field(default=None, repr=False)
     _scratch: threading.local = field(default_factory=threading.local, repr=False)
+    _pairs: np.ndarray | None = field(default=None, repr=False)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     @property
     def tri_labels(self) -> np.ndarray:
@@ -136,13 +138,18 @@ class LabelSurfaces:
         return np.concatenate([[0], self.labels]).astype(np.int64)[self.tri_index]
 
     def _label_lists(self):
-        if self._lists is None:
-            nlab = len(self.labels)
-            start = np.zeros(nlab + 2, np.int64)
-            entries = np.empty(2 * len(self.triangles), np.int64)
-            _label_lists(np.ascontiguousarray(self.tri_index), len(self.triangles), nlab, start, entries)
-            self._lists = (start, entries)
+        with self._lock:
+            if self._lists is None:
+                self._lists = self._make_label_lists()
         return self._lists
+
+    def _make_label_lists(self):
+        """Each label's triangles (CSR over labels; entry = 2 * triangle + reversed)."""
+        nlab = len(self.labels)
+        start = np.zeros(nlab + 2, np.int64)
+        entries = np.empty(2 * len(self.triangles), np.int64)
+        _label_lists(np.ascontiguousarray(self.tri_index), len(self.triangles), nlab, start, entries)
+        return start, entries
 
     def index(self, label: int) -> int:
         """Position of a label value in :attr:`labels`."""
@@ -207,8 +214,11 @@ class LabelSurfaces:
         cell (of one label's mesh, or all)."""
         if self.groups is None or len(self.groups[0]) <= 1:
             return 0
-        vts, vt = incidence(self.vertices, self.triangles)
-        pairs = crossings(self.vertices, self.triangles, vts, vt, *self.groups)
+        with self._lock:  # one test for all labels (the pairs are cached)
+            if self._pairs is None:
+                vts, vt = incidence(self.vertices, self.triangles)
+                self._pairs = crossings(self.vertices, self.triangles, vts, vt, *self.groups)
+        pairs = self._pairs
         if label is None or not len(pairs):
             return int(len(pairs))
         k = self.index(label) + 1
