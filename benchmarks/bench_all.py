@@ -20,7 +20,10 @@ skipped with a note when not installed):
    process (nothing is compiled at run time: the first run is any run);
    peak RSS of ``mcube extract`` on the 512x512x300 volume against its size
    plus the interpreter's baseline (the same command on a tiny volume);
-5. scaling: the whole command on the field at 128^3, 256^3, 512^3.
+5. scaling: the whole command on the field at 128^3, 256^3, 512^3;
+6. label maps (bench_labels.py): surface nets against vtkSurfaceNets3D
+   in-process on a 512x512x300 100-label map and a ~110-label brain-atlas-like
+   map, and the whole command against a fresh-process VTK script.
 
 Timings on shared machines drift: tools are interleaved round by round and
 the ratios are medians of per-round ratios. The summary at the end lists
@@ -351,6 +354,30 @@ def section_scaling(tmp: Path, quick: bool) -> None:
                whole_growth <= 1.2)
 
 
+# --------------------------------------------------------------------------
+# 6. label maps
+# --------------------------------------------------------------------------
+
+
+def section_labels(rounds: int) -> None:
+    print("\n## 6. label maps (benchmarks/bench_labels.py)")
+    try:
+        import vtk  # noqa: F401
+    except ImportError:
+        print("note: vtk is not installed (pip install vtk): skipped")
+        return
+    import bench_labels
+
+    res = bench_labels.main(["--repeat", str(max(rounds, 3))])
+    for case, what in (("big", "512x512x300, 100 labels"), ("atlas", f"brain-atlas-like, {res['atlas']['labels']} labels")):
+        r = res[case]["ratio_wall"]
+        target(f"surface nets vs vtkSurfaceNets3D, {what}", f"{r:.2f}x wall ({res[case]['ratio_cpu']:.2f}x CPU)",
+               "<= 1.5x", r <= 1.5)
+    c = res["command"]
+    target("label map whole command vs a VTK script", f"{c['ratio_wall']:.2f}x ({c['structures']} files)",
+           "<= 1.0x", c["ratio_wall"] <= 1.0 and c["print_ready"])
+
+
 def _byte_compile_mcube() -> None:
     """Write mcube's .pyc files once, as ``pip install .`` does at install time.
 
@@ -386,6 +413,7 @@ def main() -> None:
         section_stages(args.rounds)
         section_whole(tmp, args.rounds)
         section_scaling(tmp, args.quick)
+    section_labels(args.rounds)
     print("\n## summary (issue #6 targets)")
     w = max(len(s[0]) for s in summary)
     for name, measured, goal, ok in summary:

@@ -330,6 +330,7 @@ def main(argv=None):
         return worker_memory(args.case, args.map, args.memory)
 
     print(f"CPUs {len(os.sched_getaffinity(0))}, load {os.getloadavg()[0]:.1f}; medians of {args.repeat} rounds")
+    results: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
         maps = {}
         for case in args.only:
@@ -352,6 +353,8 @@ def main(argv=None):
                 out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
                 mem[tool] = json.loads(out.splitlines()[-1])["mb"]
             m, v = t["mcube"], t["vtk"]
+            results[case] = {"ratio_wall": t["ratio_wall"], "ratio_cpu": t["ratio_cpu"], "labels": t["labels"],
+                             "mb_ratio": mem["mcube"] / max(mem["vtk"], 1e-9)}
             print(f"{case + ' (' + str(t['labels']) + ' labels)':<40} {m['wall']:10.3f} {m['cpu']:6.3f} {v['wall']:9.3f} "
                   f"{v['cpu']:6.3f} {t['ratio_wall']:7.2f} {t['ratio_cpu']:6.2f} {mem['mcube']:9.0f} {mem['vtk']:7.0f} "
                   f"{mem['mcube'] / max(mem['vtk'], 1e-9):5.2f}  {m['faces']} / {v['faces']}  (load {t['load']:.1f})")
@@ -363,6 +366,9 @@ def main(argv=None):
                 r = res[k]
                 print(f"{k:<44} {r['wall']:7.2f} {r['cpu']:7.2f} {r['wall'] / ref['wall']:11.2f} {r['cpu'] / ref['cpu']:6.2f}")
             print(f"({res['structures']} structures, all print-ready: {res['print_ready']})")
+            results["command"] = {"ratio_wall": res["mcube extract (defaults: surface nets)"]["wall"] / ref["wall"],
+                                  "print_ready": res["print_ready"], "structures": res["structures"]}
+    return results
 
 
 if __name__ == "__main__":
