@@ -161,7 +161,9 @@ def section_extract(tmp: Path, rounds: int, quick: bool) -> None:
 
 
 def stages_worker(repeat: int) -> dict:
-    sys.path.insert(0, str(REPO / "src"))
+    import mcube_source
+
+    mcube_source.use()
     import fast_simplification
     import trimesh
     from trimesh.smoothing import filter_taubin

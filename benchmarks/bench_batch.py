@@ -20,6 +20,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import mcube_source
+
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"
 CT_SERIES = DATA / "ct-pancreas" / "series"
@@ -59,7 +61,7 @@ def peak_rss_one_case(outdir: Path, extra: list[str]) -> dict:
         "print(json.dumps({'peak_rss': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,"
         " 'voxels': c.voxels, 'estimate': c.est_bytes}))\n"
     )
-    env = dict(os.environ, PYTHONPATH=str(REPO / "src"))
+    env = mcube_source.child_env()
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -87,7 +89,7 @@ def main() -> None:
         extra += ["--smooth", args.smooth]
     if args.decimate is not None:
         extra += ["--decimate", args.decimate]
-    env = dict(os.environ, PYTHONPATH=str(REPO / "src"))
+    env = mcube_source.child_env()
     rows = []
     with tempfile.TemporaryDirectory(prefix="mcube-bench-batch-") as tmp:
         tmp = Path(tmp)

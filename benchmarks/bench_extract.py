@@ -1,16 +1,16 @@
 """Benchmark the marching-cubes engines on CT-sized volumes, in one run.
 
-    PYTHONPATH=src python benchmarks/bench_extract.py [--quick] [--cold-compile]
+    python benchmarks/bench_extract.py [--quick]
 
 Cases: a 512x512x300 int16 CT-like slice stack at iso 299.5, a smooth
 512^3 float32 field at 0 (and the same field at 128^3 and 256^3 for
 scaling), and the real ../shared/data/ct-pancreas series at 299.5 when it
-is there. Tools: mcube's engine (2 numba threads), scikit-image Lewiner
+is there. mcube: see benchmarks/mcube_source.py. Tools: mcube's engine (C, 2 threads), scikit-image Lewiner
 (single-threaded), VTK vtkFlyingEdges3D with 1 and 2 threads (skipped with
 a note when vtk is missing).
 
 Time: one subprocess per case loads the volume, warms every tool up (a
-tiny volume for imports and numba's cache, then one full-size call), then
+tiny volume for imports and library loads, then one full-size call), then
 runs rounds in which every tool runs once, in rotating order. Reported:
 the median over rounds of each tool's wall time and of its ratio to
 VTK-2-threads *in the same round*, which cancels most of the drift of a
@@ -19,7 +19,7 @@ shared machine (other jobs come and go between rounds, not within one).
 Memory: one fresh subprocess per (case, tool) makes one full-size call;
 extra = peak RSS during it (Linux VmHWM, reset just before the call) minus
 RSS before it. That counts everything the call allocates, outputs and
-C/C++ buffers included, which tracemalloc would not see for VTK or numba,
+C/C++ buffers included, which tracemalloc would not see for VTK or mcube's kernels,
 and a fresh process keeps one tool's heap from hiding another's.
 """
 from __future__ import annotations
@@ -108,7 +108,9 @@ def pancreas_ct() -> np.ndarray | None:
 def _tool(name: str):
     """A function ``run(volume, iso) -> n_faces`` for a tool, or None if unavailable."""
     if name == "mcube":
-        sys.path.insert(0, str(REPO / "src"))
+        import mcube_source
+
+        mcube_source.use()
         from mcube.stages.mc_engine import marching_cubes_fast
 
         def run(vol, iso):
@@ -170,7 +172,7 @@ def _reset_peak() -> bool:
 
 
 def _warm(run, vol, iso) -> float:
-    """Seconds of a first call on a tiny volume (imports, numba cache load or compile)."""
+    """Seconds of a first call on a tiny volume (imports, library loads)."""
     tiny = np.zeros((4, 4, 4), vol.dtype)
     tiny[1:3, 1:3, 1:3] = np.iinfo(vol.dtype).max if vol.dtype.kind in "iu" else 1
     t0 = time.perf_counter()
@@ -227,7 +229,6 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="skip the 512^3 field and the real CT")
     ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--cold-compile", action="store_true", help="also time mcube's numba compile from an empty cache")
     ap.add_argument("--memory-worker", nargs=3, help=argparse.SUPPRESS)
     ap.add_argument("--timing-worker", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -248,15 +249,6 @@ def main() -> None:
             cases.append(("ct-pancreas 512x512x134 int16", pancreas_ct, 299.5))
     print(f"python {sys.version.split()[0]}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
     with tempfile.TemporaryDirectory() as tmp:
-        if args.cold_compile:
-            env = dict(os.environ, NUMBA_CACHE_DIR=os.path.join(tmp, "numba-cold"))
-            path = os.path.join(tmp, "tiny.npy")
-            np.save(path, np.zeros((8, 8, 8), np.int16))
-            t0 = time.perf_counter()
-            r = _spawn(["--memory-worker", "mcube", path, "0.5"], env)
-            cold = r.get("first_call", float("nan"))
-            total = time.perf_counter() - t0
-            print(f"mcube cold start (empty numba cache): first call {cold:.1f} s, process {total:.1f} s")
         header = f"{'case':32s} {'tool':8s} {'time s':>8s} {'x vtk-2t':>9s} {'extra MB':>9s} {'faces':>10s}"
         header += "  first call s"
         print(header)

@@ -51,8 +51,11 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "src"))
 sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import mcube_source  # noqa: E402
+
+mcube_source.use()
 
 from mcube.io.glb import TO_GLTF, srgb_to_linear  # noqa: E402
 from mcube.io.mesh_read import read_mesh  # noqa: E402

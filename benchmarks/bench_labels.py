@@ -46,6 +46,10 @@ import time
 
 import numpy as np
 
+import mcube_source
+
+mcube_source.use()
+
 SPACING = {"big": (0.8, 0.8, 1.5), "atlas": (1.0, 1.0, 1.0)}
 
 
@@ -289,8 +293,7 @@ def whole_command(atlas: np.ndarray, repeat: int, tmp: str) -> dict:
     script = os.path.join(tmp, "vtk_surfacenets.py")
     with open(script, "w") as f:
         f.write(VTK_SCRIPT)
-    src = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "src")
-    env = dict(os.environ, PYTHONPATH=src + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = mcube_source.child_env()
     cmds = {
         "vtk script": [sys.executable, script, nii, os.path.join(tmp, "out.vtp")],
         "mcube extract (defaults: surface nets)": [sys.executable, "-m", "mcube", "extract", nii, "--labels", "all",

@@ -28,8 +28,11 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "src"))
 sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import mcube_source  # noqa: E402
+
+mcube_source.use()
 
 from mcube.model import Mesh, Volume  # noqa: E402
 from mcube.stages import decimate as dec  # noqa: E402
@@ -42,7 +45,7 @@ SHARED = ROOT.parent / "shared" / "data"
 
 
 def timed(fn, repeat):
-    fn()  # warm-up (numba cache load, imports)
+    fn()  # warm-up (imports, library loads)
     ts, out = [], None
     for _ in range(repeat):
         t0 = time.perf_counter()

@@ -28,8 +28,11 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path[:0] = [str(REPO / "src"), str(REPO / "tests"), str(REPO / "benchmarks")]
-os.environ["PYTHONPATH"] = str(REPO / "src") + os.pathsep + os.environ.get("PYTHONPATH", "")
+sys.path[:0] = [str(REPO / "tests"), str(REPO / "benchmarks")]
+import mcube_source  # noqa: E402
+
+mcube_source.use()
+os.environ.update(mcube_source.child_env())
 
 from browser import Browser, find_chromium  # noqa: E402
 from test_view_browser import measure_latency, start_view  # noqa: E402
