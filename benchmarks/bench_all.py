@@ -370,7 +370,7 @@ def section_labels(rounds: int) -> None:
         return
     import bench_labels
 
-    res = bench_labels.main(["--repeat", str(max(rounds, 3))])
+    res = bench_labels.main(["--repeat", str(max(rounds, 7))])  # (short rounds: more of them)
     for case, what in (("big", "512x512x300, 100 labels"), ("atlas", f"brain-atlas-like, {res['atlas']['labels']} labels")):
         r = res[case]["ratio_wall"]
         target(f"surface nets vs vtkSurfaceNets3D, {what}", f"{r:.2f}x wall ({res[case]['ratio_cpu']:.2f}x CPU)",
