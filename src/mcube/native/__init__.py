@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import ctypes
 import importlib.util
+import itertools
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
@@ -155,8 +156,10 @@ def parallel(fn, n_items: int, *, min_items: int = 1, chunks: int | None = None)
 
     ``fn`` should call a kernel (the GIL is released for it). Chunks are
     at least ``min_items`` long; ``chunks`` asks for a number of them (default:
-    one per thread). Returns the results in chunk order; the calling thread
-    runs the first chunk itself.
+    one per thread; more than threads, for a result that must not depend on
+    the thread count, or for uneven work). Each thread, the calling one
+    included, takes the next chunk as it finishes one. Returns the results
+    in chunk order.
     """
     n = threads()
     parts = max(1, min(chunks or n, n_items // max(min_items, 1) or 1))
@@ -164,10 +167,22 @@ def parallel(fn, n_items: int, *, min_items: int = 1, chunks: int | None = None)
     ranges = [(int(bounds[i]), int(bounds[i + 1])) for i in range(parts)]
     if parts == 1 or n == 1 or getattr(_IN_POOL, "active", False):
         return [fn(a, b) for a, b in ranges]
-    pool = _pool(min(n, parts) - 1)
-    futures = [pool.submit(fn, a, b) for a, b in ranges[1:]]
-    first = fn(*ranges[0])
-    return [first] + [f.result() for f in futures]
+    results: list = [None] * parts
+    order = itertools.count()  # (its next() is atomic)
+
+    def drain() -> None:
+        for i in iter(order.__next__, parts):
+            if i >= parts:
+                return
+            results[i] = fn(*ranges[i])
+
+    helpers = min(n, parts) - 1
+    pool = _pool(helpers)
+    futures = [pool.submit(drain) for _ in range(helpers)]
+    drain()
+    for f in futures:
+        f.result()
+    return results
 
 
 def each(fn, items: list, *, cost=None) -> list:
