@@ -35,6 +35,8 @@ import numpy as np
 import pydicom
 import pytest
 
+from mcube_env import MCUBE_PATH
+
 import dicom_factory as fac
 from phantoms import make_affine, rotation
 
@@ -47,7 +49,7 @@ TMP_PREFIX = ".mcube-tmp-"
 # ---------------------------------------------------------------------------
 def _env() -> dict:
     env = dict(os.environ)
-    env["PYTHONPATH"] = str(REPO / "src") + os.pathsep + env.get("PYTHONPATH", "")
+    env["PYTHONPATH"] = MCUBE_PATH + os.pathsep + env.get("PYTHONPATH", "")
     return env
 
 

@@ -22,6 +22,8 @@ import nibabel as nib
 import numpy as np
 import pytest
 
+from mcube_env import MCUBE_PATH
+
 import dicom_factory as F
 import phantoms as P
 from mcube.batch import case as BC, local as BL, manifest as BM, run as B
@@ -41,7 +43,7 @@ LABEL_RADII = {1: 8.0, 2: 6.0}  # patient02/seg.nii.gz
 
 
 def _env() -> dict:
-    return dict(os.environ, PYTHONPATH=str(REPO / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    return dict(os.environ, PYTHONPATH=MCUBE_PATH + os.pathsep + os.environ.get("PYTHONPATH", ""))
 
 
 def run_cli(*args, timeout=240, **kw):

@@ -12,6 +12,8 @@ import nibabel as nib
 import numpy as np
 import pytest
 
+from mcube_env import MCUBE_PATH
+
 import phantoms as P
 
 REPO = Path(__file__).resolve().parents[1]
@@ -21,7 +23,7 @@ SAMPLE = REPO / "sample_data"
 def run(*args, cwd=None, timeout=300):
     """Run `python -m mcube ARGS` in a subprocess (the real entry point, exit codes included)."""
     env = dict(os.environ)
-    src = str(REPO / "src")
+    src = MCUBE_PATH
     env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
     return subprocess.run([sys.executable, "-m", "mcube", *map(str, args)], capture_output=True, text=True,
                           cwd=cwd, env=env, timeout=timeout)
@@ -189,7 +191,7 @@ def test_extract_of_a_plain_ct_series_imports_neither_pydicom_nor_scipy_linalg(t
         "assert rep['print_ready'] and rep['faces'] > 0, rep\n"
         "print(sorted(m for m in ('pydicom', 'scipy.linalg') if m in sys.modules))\n"
     )
-    env = dict(os.environ, PYTHONPATH=str(REPO / "src") + os.pathsep + str(REPO / "tests"))
+    env = dict(os.environ, PYTHONPATH=MCUBE_PATH + os.pathsep + str(REPO / "tests"))
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip().splitlines()[-1] == "[]"
@@ -218,7 +220,7 @@ def test_entry_point_ends_like_a_normal_exit(tmp_path):
         "main()\n"
         "print('not reached')\n"
     )
-    env = dict(os.environ, PYTHONPATH=str(REPO / "src"))
+    env = dict(os.environ, PYTHONPATH=MCUBE_PATH)
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
     assert res.returncode == 0, res.stderr
     assert "not reached" not in res.stdout

@@ -12,6 +12,8 @@ import nibabel as nib
 import numpy as np
 import pytest
 
+from mcube_env import MCUBE_PATH
+
 import phantoms as P
 
 REPO = Path(__file__).resolve().parents[1]
@@ -19,7 +21,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 def run(*args, timeout=300):
     env = dict(os.environ)
-    env["PYTHONPATH"] = str(REPO / "src") + os.pathsep + env.get("PYTHONPATH", "")
+    env["PYTHONPATH"] = MCUBE_PATH + os.pathsep + env.get("PYTHONPATH", "")
     return subprocess.run([sys.executable, "-m", "mcube", *map(str, args)], capture_output=True, text=True,
                           env=env, timeout=timeout)
 

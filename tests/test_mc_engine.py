@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from mcube_env import MCUBE_PATH
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -671,7 +673,7 @@ def test_first_call_compiles_nothing_and_logs_nothing():
         "v, f = marching_cubes_fast(a, 0.5)\n"
         "print(len(f), time.perf_counter() - t)\n"
     )
-    src = str(Path(__file__).resolve().parents[1] / "src")
+    src = MCUBE_PATH
     env = {**__import__("os").environ, "PYTHONPATH": src}
     t0 = time.perf_counter()
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)

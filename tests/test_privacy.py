@@ -32,6 +32,8 @@ import numpy as np
 import pydicom
 import pytest
 
+from mcube_env import MCUBE_PATH
+
 import dicom_factory as fac
 from phantoms import make_affine, rotation
 
@@ -67,7 +69,7 @@ NAME_PARTS = sorted({part for k in PERSON_NAMES for part in IDENTIFIERS[k].split
 
 def run(*args, cwd=None, timeout=300):
     env = dict(os.environ)
-    env["PYTHONPATH"] = str(REPO / "src") + os.pathsep + env.get("PYTHONPATH", "")
+    env["PYTHONPATH"] = MCUBE_PATH + os.pathsep + env.get("PYTHONPATH", "")
     return subprocess.run([sys.executable, "-m", "mcube", *map(str, args)], capture_output=True, text=True,
                           env=env, cwd=cwd, timeout=timeout)
 
@@ -431,7 +433,7 @@ def _view_session(args: list, export_dir: Path, calls: list[tuple[str, str, byte
     import signal
 
     env = dict(os.environ)
-    env["PYTHONPATH"] = str(REPO / "src") + os.pathsep + env.get("PYTHONPATH", "")
+    env["PYTHONPATH"] = MCUBE_PATH + os.pathsep + env.get("PYTHONPATH", "")
     p = subprocess.Popen([sys.executable, "-m", "mcube", "--debug", "view", *map(str, args), "--no-browser",
                           "--export-dir", str(export_dir)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True, env=env)

@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mcube_env import MCUBE_PATH
+
 from mcube.render import view
 from mcube.stages.extract import extract_surface
 from viewkit import Server, label_phantom, orientation_phantom, parse_meshes, write_nifti
@@ -212,7 +214,7 @@ def test_export_equals_mcube_extract(ct_case, tmp_path):
     args = res["command"].split()[2:]
     args[args.index("-o") + 1] = str(out)
     cli = subprocess.run([sys.executable, "-m", "mcube", "extract", *args], capture_output=True, text=True,
-                         env={**os.environ, "PYTHONPATH": str(REPO / "src")}, timeout=300)
+                         env={**os.environ, "PYTHONPATH": MCUBE_PATH}, timeout=300)
     assert cli.returncode == 0, cli.stderr
     from mcube.io.mesh_read import read_mesh
 
@@ -259,7 +261,7 @@ def test_labels_listed_and_exported(tmp_path):
 
 # ------------------------------------------------------------------- command
 def _start(*args, cwd):
-    env = {**os.environ, "PYTHONPATH": str(REPO / "src")}
+    env = {**os.environ, "PYTHONPATH": MCUBE_PATH}
     return subprocess.Popen([sys.executable, "-m", "mcube", "view", *map(str, args)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=env, cwd=cwd)
 

@@ -23,6 +23,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mcube_env import MCUBE_PATH
+
 from browser import Browser, find_chromium
 from viewkit import MARKER_CENTRE, Server, label_phantom, orientation_phantom, write_nifti
 
@@ -176,7 +178,7 @@ def measure_latency(b: Browser, url: str, isos) -> list[dict]:
 
 
 def start_view(path, *extra) -> tuple[subprocess.Popen, str]:
-    env = {**os.environ, "PYTHONPATH": str(REPO / "src")}
+    env = {**os.environ, "PYTHONPATH": MCUBE_PATH}
     p = subprocess.Popen([sys.executable, "-m", "mcube", "view", str(path), "--no-browser", *extra],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     return p, p.stdout.readline().strip()
