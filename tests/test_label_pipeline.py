@@ -88,8 +88,23 @@ def _reversed(key: tuple) -> tuple:
 
 def _bodies(path: Path) -> list[tuple[np.ndarray, np.ndarray]]:
     """The bodies of a multi-body file as stored (millimetres), read without mcube:
-    3MF and GLB with trimesh (the geometry, not the scene's metre/Y-up view of
-    GLB), OBJ by its ``o`` blocks here (trimesh merges objects that share a material)."""
+    GLB with trimesh (the geometry, not the scene's metre/Y-up view), 3MF's XML
+    and OBJ's ``o`` blocks here (trimesh's 3MF reader needs lxml; its OBJ
+    reader merges objects that share a material)."""
+    if path.suffix == ".3mf":
+        import zipfile
+        import xml.etree.ElementTree as ET
+
+        ns = {"m": "http://schemas.microsoft.com/3dmanufacturing/core/2015/02"}
+        with zipfile.ZipFile(path) as z:
+            root = ET.fromstring(z.read("3D/3dmodel.model"))
+        out = []
+        for mesh in root.iterfind(".//m:object/m:mesh", ns):
+            v = np.array([[float(x.get(a)) for a in "xyz"] for x in mesh.iterfind("m:vertices/m:vertex", ns)],
+                         np.float32)
+            f = np.array([[int(t.get(a)) for a in ("v1", "v2", "v3")] for t in mesh.iterfind("m:triangles/m:triangle", ns)])
+            out.append((v, f))
+        return out
     if path.suffix == ".obj":
         verts, bodies = [], []
         for line in path.read_text().splitlines():
