@@ -136,10 +136,5 @@ class ExtractOptions:
             return float(self.decimate)
         return 0.0 if label_map and self.label_engine() == "surfacenets" else DEFAULT_DECIMATE
 
-    def keeps_shared_boundaries(self) -> bool:
-        """Whether a label map's meshes keep the vertices neighbouring labels share."""
-        return self.label_engine() == "surfacenets" and (
-            self.raw or (self.reduction(True) == 0 and not self.target_faces and not self.max_error_mm))
-
     def to_dict(self) -> dict:
         return asdict(self)

@@ -145,9 +145,11 @@ def mesh_one(target: Target, opts: ExtractOptions, *, release: bool = False, nor
     """
     from .stages.extract import extract_surface, resolve_iso
 
+    engine = opts.label_engine() if target.label is not None else opts.scalar_engine()
+    if engine == "surfacenets":  # one label of a label map, without the others
+        return mesh_labels(target.volume, [target], opts, normals=normals)[0]
     vol = target.volume
     stages: list[dict] = []
-    engine = opts.label_engine() if target.label is not None else opts.scalar_engine()
     iso, inside = (0.5, "above") if target.label is not None else resolve_iso(vol, target.iso, target.inside)
     if opts.fill_holes or opts.hollow_mm:
         vol, iso, inside, vstages = _volume_stages(vol, iso, inside, target.label, opts, engine)
@@ -158,8 +160,6 @@ def mesh_one(target: Target, opts: ExtractOptions, *, release: bool = False, nor
     voxels = None if opts.hollow_mm else inside_voxel_count(vol, iso, inside, label)
     t0 = time.perf_counter()
     step(f"extracting {target.name}" if target.name else "extracting the surface")
-    if engine == "surfacenets":  # one label of a label map, without the others
-        return mesh_labels(vol, [target], opts, normals=normals)[0]
     raw = extract_surface(vol, iso, inside=inside, label=label, engine=engine)
     stages.append(stage_record("extract", t0, raw))
     field = None
@@ -245,6 +245,7 @@ def _mesh_labels_surface_nets(volume: Volume, targets: list[Target], opts: Extra
     :meth:`~mcube.stages.surface_nets.LabelSurfaces.check`) instead of the
     full self-intersection test, which could not find anything else.
     """
+    from .stages.extract import label_absent
     from .stages.surface_nets import DEFAULT_ITERATIONS, label_surfaces
 
     step(f"meshing {len(targets)} label{'s' if len(targets) != 1 else ''} (surface nets)")
@@ -254,16 +255,11 @@ def _mesh_labels_surface_nets(volume: Volume, targets: list[Target], opts: Extra
                               pass_band=opts.pass_band)
     per_label_s = (time.perf_counter() - t0) / max(len(targets), 1)
     present = {int(v) for v in surfaces.labels}
-    for tgt in targets:
-        if int(tgt.label) not in present and len(targets) == 1:
-            from .stages.extract import label_absent
-
-            raise label_absent(volume, int(tgt.label))
+    if len(targets) == 1 and int(targets[0].label) not in present:
+        raise label_absent(volume, int(targets[0].label))
 
     def finish(tgt: Target) -> Result:
         if int(tgt.label) not in present:
-            from .stages.extract import label_absent
-
             return Result(Mesh(np.zeros((0, 3)), np.zeros((0, 3))),
                           {"label": tgt.label, "name": tgt.name, "error": str(label_absent(volume, int(tgt.label)))})
         mesh = surfaces.mesh(int(tgt.label))

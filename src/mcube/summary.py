@@ -17,7 +17,7 @@ def _deviation(r: dict) -> str:
     extracted = "surface-nets" if stages and stages[0].get("engine") == "surfacenets" else "marching-cubes"
     out = f", at most {dev:.2f} mm from the {extracted} surface" if isinstance(dev, (int, float)) and changed else ""
     bound = (r.get("options") or {}).get("max_error_mm")
-    dec = next((s for s in r.get("stages", []) if s.get("name") == "decimate"), None)
+    dec = next((s for s in stages if s.get("name") == "decimate"), None)
     if bound and dec is not None and dec.get("max_error_mm") is not None:
         out += f" (decimation within {dec['max_error_mm']:.3g} mm of the smoothed surface, bound {bound:g} mm)"
     return out
