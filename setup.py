@@ -21,8 +21,9 @@ class BuildNative(build_ext):
         if self.compiler.compiler_type == "msvc":
             args = ["/O2", "/fp:precise"]
         else:
+            # (-fno-math-errno: sqrt without the errno branch; IEEE results unchanged)
             args = ["-O3", "-std=c99", "-ffp-contract=off", "-fno-strict-aliasing", "-fvisibility=hidden",
-                    "-Wall", "-Wno-unused-function"]
+                    "-fno-math-errno", "-Wall", "-Wno-unused-function"]
         for ext in self.extensions:
             ext.extra_compile_args = args
         super().build_extensions()

@@ -421,3 +421,47 @@ def test_totalsegmentator_examples(name):
         pub = json.loads(stats.read_text())
         by_volume = sorted(round(v["volume"], 3) for v in pub.values() if v["volume"] > 0)
         assert sorted(np.round(voxel, 3).tolist()) == by_volume
+
+
+def test_portable_smoothing_pass_matches_the_vector_one(tmp_path):
+    """Compilers without GCC vector types (MSVC) build the scalar form of
+    sn_smooth_pass: built here from the same source, it gives the installed
+    kernel's result bit for bit (same IEEE operations, lane by lane), on
+    stencils of every width, the wide fallback and every box flag."""
+    import ctypes
+    import shutil
+    import subprocess
+
+    from mcube.stages import surface_nets as sn
+
+    # the source of the checkout under test (an installed mcube has no .c files)
+    src = Path(__file__).resolve().parents[1] / "src" / "mcube" / "native" / "surface_nets.c"
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if not src.exists() or cc is None:
+        pytest.skip("needs the C source and a C compiler")
+    lib = tmp_path / "scalar.so"
+    subprocess.run([cc, "-O2", "-std=c99", "-ffp-contract=off", "-fno-math-errno", "-shared", "-fPIC",
+                    "-DMCUBE_SCALAR_SMOOTH", f"-I{src.parent}", str(src), "-o", str(lib), "-lm"], check=True)
+    scalar = ctypes.CDLL(str(lib)).sn_smooth_pass
+    scalar.restype = None
+    scalar.argtypes = sn._smooth_pass.argtypes
+
+    rng = np.random.default_rng(5)
+    nv, width = 5000, sn._STENCIL_WIDTH
+    vcell = rng.integers(0, 40, (nv, 3)).astype(np.int32)
+    x = np.zeros((nv, 4), np.float32)
+    x[:, :3] = vcell + rng.uniform(0.1, 0.9, (nv, 3))
+    count = rng.integers(0, 9, nv).astype(np.uint8)  # 7 and 8: wider than the packed stencil
+    start = np.concatenate([[0], np.cumsum(np.maximum(count, 1))]).astype(np.int64)
+    nb = rng.integers(0, nv, int(start[-1])).astype(np.int32)
+    pack = np.repeat(np.arange(nv, dtype=np.int32), width).reshape(nv, width)
+    for v in np.flatnonzero(count <= width):
+        pack[v, :count[v]] = nb[start[v]:start[v] + count[v]]
+    vflag = rng.integers(0, 8, nv).astype(np.uint8)
+    outs = []
+    for fn in (sn._smooth_pass, scalar):
+        y = np.full_like(x, np.nan)
+        fn(x, y, np.ascontiguousarray(pack.ravel()), start, count, nb, vcell, vflag, 0.63, 0.5, 0, nv)
+        outs.append(y[:, :3])
+    assert np.array_equal(outs[0], outs[1])
+    assert np.all(np.isfinite(outs[0])) and not np.array_equal(outs[0], x[:, :3])

@@ -946,15 +946,22 @@ MC_EXPORT void sn_incidence(const int32_t *quad, i64 nq, i64 nv, i64 *start, int
 
 static inline uint32_t pair_key(u16 a, u16 b) { return a < b ? ((uint32_t)a << 16) | b : ((uint32_t)b << 16) | a; }
 
+/* Stencil slots per vertex in the smoothing passes: pack[SW v + j] is the
+ * j-th neighbour of v for j < count[v], else v itself (so the sum over all
+ * SW slots less SW x_v is the sum of (x_j - x_v) over the stencil, without a
+ * branch on its size); a vertex with more neighbours has them in nb only. */
+#define SW 6
+
 /* Smoothing stencil of vertices [v0, v1): a vertex on one interface averages
  * all its neighbours; a junction vertex (quads of several label pairs) only
  * the neighbours along junction edges (edges whose quads have several label
  * pairs), when it has exactly two; otherwise it stays. The neighbours go to
- * nb[start[v] ..] (room for one per incident quad: exactly what a manifold
- * fan has; a fat cell's centre, whose quads do not form one fan, keeps the
- * first ones), their number to count[v]; junction vertices get bit 4 in vflag. */
+ * pack (up to SW of them) or nb[start[v] ..] (more: room for one per
+ * incident quad, exactly what a manifold fan has; a fat cell's centre, whose
+ * quads do not form one fan, keeps the first ones), their number to
+ * count[v]; junction vertices get bit 4 in vflag. */
 MC_EXPORT void sn_stencil(const int32_t *quad, const u16 *qlab, const i64 *start, const int32_t *inc, i64 v0, i64 v1,
-                          u8 *count, int32_t *nb, u8 *vflag)
+                          u8 *count, int32_t *pack, int32_t *nb, u8 *vflag)
 {
     for (i64 v = v0; v < v1; v++) {
         int32_t un[64];
@@ -988,7 +995,7 @@ MC_EXPORT void sn_stencil(const int32_t *quad, const u16 *qlab, const i64 *start
                 }
             }
         }
-        int32_t *o = nb + start[v];
+        int32_t o[64];
         int n = 0, cap = (int)(start[v + 1] - start[v]);
         if (!junction) {
             for (int j = 0; j < nu && n < cap; j++)
@@ -1005,6 +1012,12 @@ MC_EXPORT void sn_stencil(const int32_t *quad, const u16 *qlab, const i64 *start
             vflag[v] |= 4;
         }
         count[v] = (u8)n;
+        if (n <= SW) {
+            for (int j = 0; j < SW; j++)
+                pack[SW * v + j] = j < n ? o[j] : (int32_t)v;
+        } else {
+            memcpy(nb + start[v], o, (size_t)n * sizeof(int32_t));
+        }
     }
 }
 
@@ -1018,55 +1031,89 @@ MC_EXPORT void sn_stencil(const int32_t *quad, const u16 *qlab, const i64 *start
 
 /* xout[v] = xin[v] + w (mean of its stencil - xin[v]), kept inside the box
  * [cell, cell + 1] of its cell (index space; a fat centre: FAT_BOX about the
- * cell's centre), for v in [v0, v1). */
-MC_EXPORT void sn_smooth_pass(const float *restrict xin, float *restrict xout, const i64 *restrict start,
-                              const u8 *restrict count, const int32_t *restrict nb, const int32_t *restrict vcell,
-                              const u8 *restrict vflag, double w, double box, i64 v0, i64 v1)
+ * cell's centre), for v in [v0, v1). Positions are 4 floats per vertex (the
+ * 4th unused): with GCC/Clang vector types one load per
+ * neighbour and the four lanes at once (the same IEEE single-precision
+ * operations as the scalar form below, lane by lane). */
+#if defined(__GNUC__) && !defined(MCUBE_SCALAR_SMOOTH) /* (the test suite builds the other form too) */
+#define MCUBE_VECTOR_SMOOTH 1
+typedef float v4f __attribute__((vector_size(16)));
+typedef int32_t v4i __attribute__((vector_size(16)));
+/* (loads and stores of any alignment: numpy promises less than 16 bytes) */
+typedef float v4f_any __attribute__((vector_size(16), aligned(4)));
+#define V4_LOAD(p) ((v4f)(*(const v4f_any *)(p)))
+/* lane-wise a ? b : c for a lane mask a (C has no vector ?:) */
+#define V4_SELECT(a, b, c) ((v4f)(((v4i)(b) & (a)) | ((v4i)(c) & ~(a))))
+#else
+#define MCUBE_VECTOR_SMOOTH 0
+#endif
+
+MC_EXPORT void sn_smooth_pass(const float *restrict xin, float *restrict xout, const int32_t *restrict pack,
+                              const i64 *restrict start, const u8 *restrict count, const int32_t *restrict nb,
+                              const int32_t *restrict vcell, const u8 *restrict vflag, double w, double box, i64 v0,
+                              i64 v1)
 {
     const float wf = (float)w;
     /* box half-width by flag: plain, fat centre, copy, fat+junction, junction, ... */
-    float halfw[8];
+    float halfw[8], rcp[SW + 1];
     for (int f = 0; f < 8; f++)
         halfw[f] = (float)((f & 3) == 1 ? FAT_BOX : ((f & 6) ? JBOX : box));
+    rcp[0] = 0;
+    for (int k = 1; k <= SW; k++)
+        rcp[k] = wf / (float)k;
     for (i64 v = v0; v < v1; v++) {
         const int n = count[v];
-        const float *x = xin + 3 * v;
-        float *o = xout + 3 * v;
-        float x0 = x[0], x1 = x[1], x2 = x[2];
-        if (!n) {
-            o[0] = x0;
-            o[1] = x1;
-            o[2] = x2;
-            continue;
-        }
-        const int32_t *k = nb + start[v];
-        float m0, m1, m2;
-        if (n == 4) { /* the usual fan */
-            const float *a = xin + 3 * (i64)k[0], *b = xin + 3 * (i64)k[1], *c = xin + 3 * (i64)k[2],
-                        *d = xin + 3 * (i64)k[3];
-            m0 = (a[0] + b[0]) + (c[0] + d[0]);
-            m1 = (a[1] + b[1]) + (c[1] + d[1]);
-            m2 = (a[2] + b[2]) + (c[2] + d[2]);
-        } else {
-            m0 = m1 = m2 = 0;
-            for (int j = 0; j < n; j++) {
-                const float *y = xin + 3 * (i64)k[j];
-                m0 += y[0];
-                m1 += y[1];
-                m2 += y[2];
-            }
-        }
-        const float t = wf / (float)n, half = halfw[vflag[v] & 7];
+        const float half = halfw[vflag[v] & 7];
         const int32_t *c = vcell + 3 * v;
-        float p0 = x0 + (t * m0 - wf * x0), p1 = x1 + (t * m1 - wf * x1), p2 = x2 + (t * m2 - wf * x2);
-        float c0 = (float)c[0] + 0.5f, c1 = (float)c[1] + 0.5f, c2 = (float)c[2] + 0.5f;
-        float l0 = c0 - half, l1 = c1 - half, l2 = c2 - half, h0 = c0 + half, h1 = c1 + half, h2 = c2 + half;
-        p0 = p0 < l0 ? l0 : p0;
-        p1 = p1 < l1 ? l1 : p1;
-        p2 = p2 < l2 ? l2 : p2;
-        o[0] = p0 > h0 ? h0 : p0;
-        o[1] = p1 > h1 ? h1 : p1;
-        o[2] = p2 > h2 ? h2 : p2;
+        float t;
+#if MCUBE_VECTOR_SMOOTH
+        const v4f x = V4_LOAD(xin + 4 * v);
+        v4f m;
+        if (n <= SW) {
+            const int32_t *k = pack + SW * v;
+            m = ((V4_LOAD(xin + 4 * (i64)k[0]) + V4_LOAD(xin + 4 * (i64)k[1])) +
+                 (V4_LOAD(xin + 4 * (i64)k[2]) + V4_LOAD(xin + 4 * (i64)k[3]))) +
+                ((V4_LOAD(xin + 4 * (i64)k[4]) + V4_LOAD(xin + 4 * (i64)k[5])) - 6.0f * x);
+            t = rcp[n];
+        } else { /* rare: a wider stencil */
+            const int32_t *k = nb + start[v];
+            m = x - x;
+            for (int j = 0; j < n; j++)
+                m += V4_LOAD(xin + 4 * (i64)k[j]) - x;
+            t = wf / (float)n;
+        }
+        const v4f cc = {(float)c[0] + 0.5f, (float)c[1] + 0.5f, (float)c[2] + 0.5f, 0.0f};
+        const v4f lo = cc - half, hi = cc + half;
+        v4f q = x + t * m;
+        q = V4_SELECT(q < lo, lo, q);
+        q = V4_SELECT(q > hi, hi, q);
+        *(v4f_any *)(xout + 4 * v) = q;
+#else
+        const float *x = xin + 4 * v;
+        float m[4];
+        if (n <= SW) {
+            const int32_t *k = pack + SW * v;
+            const float *a = xin + 4 * (i64)k[0], *b = xin + 4 * (i64)k[1], *c2 = xin + 4 * (i64)k[2],
+                        *d = xin + 4 * (i64)k[3], *e = xin + 4 * (i64)k[4], *f = xin + 4 * (i64)k[5];
+            for (int l = 0; l < 4; l++)
+                m[l] = ((a[l] + b[l]) + (c2[l] + d[l])) + ((e[l] + f[l]) - 6.0f * x[l]);
+            t = rcp[n];
+        } else {
+            const int32_t *k = nb + start[v];
+            for (int l = 0; l < 4; l++)
+                m[l] = 0;
+            for (int j = 0; j < n; j++)
+                for (int l = 0; l < 4; l++)
+                    m[l] += xin[4 * (i64)k[j] + l] - x[l];
+            t = wf / (float)n;
+        }
+        const float cc[4] = {(float)c[0] + 0.5f, (float)c[1] + 0.5f, (float)c[2] + 0.5f, 0.0f};
+        for (int l = 0; l < 4; l++) {
+            float q = x[l] + t * m[l], lo = cc[l] - half, hi = cc[l] + half;
+            q = q < lo ? lo : q;
+            xout[4 * v + l] = q > hi ? hi : q;
+        }
+#endif
     }
 }
 
@@ -1080,11 +1127,12 @@ static inline double dist2(const double *V, i64 a, i64 b)
 }
 
 
-/* X[v] = M x[v] + t for v in [v0, v1) (index space to world). */
-MC_EXPORT void sn_transform(const float *x, double *X, const double *M, const double *t, i64 v0, i64 v1)
+/* X[v] = M x[v] + t for v in [v0, v1) (index space to world; x: stride
+ * floats per vertex). */
+MC_EXPORT void sn_transform(const float *x, i64 stride, double *X, const double *M, const double *t, i64 v0, i64 v1)
 {
     for (i64 v = v0; v < v1; v++) {
-        const float *p = x + 3 * v;
+        const float *p = x + stride * v;
         double *o = X + 3 * v;
         for (int d = 0; d < 3; d++)
             o[d] = M[3 * d] * p[0] + M[3 * d + 1] * p[1] + M[3 * d + 2] * p[2] + t[d];
@@ -1288,29 +1336,55 @@ MC_EXPORT void sn_quad_areas(const double *X, const int32_t *quad, i64 q0, i64 q
     }
 }
 
-/* Xout[v] = X[v] + sum over its quads of (d[front] - d[back]) N_q / sum |N_q|
- * (N_q: the quad's vector area, pointing from front to back), v in [v0, v1):
- * a label-pair offset along the surface normal that keeps every shared
- * vertex shared. Vertices of split and fat cells stay (vflag). */
-MC_EXPORT void sn_offset(const double *X, double *Xout, const double *N, const u16 *qlab, const i64 *start,
-                         const int32_t *inc, const u8 *vflag, const double *dl, i64 v0, i64 v1)
+/* The offset of vertex v: the sum over its quads of (d[front] - d[back]) N_q
+ * / sum |N_q| (N_q: the quad's vector area, pointing from front to back), a
+ * label-pair offset along the surface normal that keeps every shared vertex
+ * shared (it depends on N, not on the positions, so it is applied in
+ * place). Vertices of split and fat cells stay (vflag). */
+static inline void offset_of(const double *N, const u16 *qlab, const i64 *start, const int32_t *inc,
+                             const u8 *vflag, const double *dl, i64 v, double *s)
+{
+    double wsum = 0;
+    s[0] = s[1] = s[2] = 0;
+    if (vflag[v] & 3) /* split and fat cells keep their sheets apart: not moved */
+        return;
+    for (i64 e = start[v]; e < start[v + 1]; e++) {
+        i64 q = inc[e] >> 2;
+        const double *n = N + 3 * q;
+        double a = sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]);
+        double d = dl[qlab[2 * q]] - dl[qlab[2 * q + 1]];
+        s[0] += d * n[0];
+        s[1] += d * n[1];
+        s[2] += d * n[2];
+        wsum += a;
+    }
+    for (int k = 0; k < 3; k++)
+        s[k] = wsum > 0 ? s[k] / wsum : 0.0;
+}
+
+/* X[v] += its offset, v in [v0, v1). */
+MC_EXPORT void sn_offset(double *X, const double *N, const u16 *qlab, const i64 *start, const int32_t *inc,
+                         const u8 *vflag, const double *dl, i64 v0, i64 v1)
 {
     for (i64 v = v0; v < v1; v++) {
-        double s[3] = {0, 0, 0}, wsum = 0;
-        if (!(vflag[v] & 3)) { /* split and fat cells keep their sheets apart: not moved */
-            for (i64 e = start[v]; e < start[v + 1]; e++) {
-                i64 q = inc[e] >> 2;
-                const double *n = N + 3 * q;
-                double a = sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]);
-                double d = dl[qlab[2 * q]] - dl[qlab[2 * q + 1]];
-                s[0] += d * n[0];
-                s[1] += d * n[1];
-                s[2] += d * n[2];
-                wsum += a;
-            }
-        }
+        double s[3];
+        offset_of(N, qlab, start, inc, vflag, dl, v, s);
         for (int k = 0; k < 3; k++)
-            Xout[3 * v + k] = X[3 * v + k] + (wsum > 0 ? s[k] / wsum : 0.0);
+            X[3 * v + k] += s[k];
+    }
+}
+
+/* The same offset, in place, for the vertices list[0..n) only (a later
+ * Newton step that moves a few labels: the others' vertices stay). */
+MC_EXPORT void sn_offset_some(double *X, const double *N, const u16 *qlab, const i64 *start, const int32_t *inc,
+                              const u8 *vflag, const double *dl, const int32_t *list, i64 n)
+{
+    for (i64 i = 0; i < n; i++) {
+        double s[3];
+        i64 v = list[i];
+        offset_of(N, qlab, start, inc, vflag, dl, v, s);
+        for (int k = 0; k < 3; k++)
+            X[3 * v + k] += s[k];
     }
 }
 
@@ -1336,6 +1410,12 @@ MC_EXPORT i64 sn_volume_matrix(const double *Nq, const u16 *qlab, const i64 *sta
     for (i64 i = 0; i < size; i++)
         slot[i] = -1;
     i64 n = 0;
+    /* the previous vertex's labels and their entries: most vertices lie on
+     * the same interface as the one before (emission order), so its entries
+     * are reused without a table lookup */
+    u16 plab[2] = {0, 0};
+    i64 pslot[3] = {-1, -1, -1};
+    int pnl = -1;
     for (i64 v = v0; v < v1; v++) {
         if (vflag[v] & 3)
             continue;
@@ -1368,6 +1448,18 @@ MC_EXPORT i64 sn_volume_matrix(const double *Nq, const u16 *qlab, const i64 *sta
         }
         if (W <= 0)
             continue;
+        if (nl <= 2 && nl == pnl && lab[0] == plab[0] && (nl < 2 || lab[1] == plab[1])) {
+            /* same entries as the previous vertex, in the same order */
+            int m = 0;
+            for (int a = 0; a < nl; a++)
+                for (int b = 0; b < nl; b++) {
+                    if (lab[a] > lab[b])
+                        continue;
+                    val[pslot[m++]] += (S[a][0] * S[b][0] + S[a][1] * S[b][1] + S[a][2] * S[b][2]) / (4 * W);
+                }
+            continue;
+        }
+        int m = 0;
         for (int a = 0; a < nl; a++)
             for (int b = 0; b < nl; b++) {
                 if (lab[a] > lab[b])
@@ -1389,7 +1481,12 @@ MC_EXPORT i64 sn_volume_matrix(const double *Nq, const u16 *qlab, const i64 *sta
                     n++;
                 }
                 val[slot[i]] += x;
+                if (m < 3)
+                    pslot[m++] = slot[i];
             }
+        pnl = nl;
+        plab[0] = nl > 0 ? lab[0] : 0;
+        plab[1] = nl > 1 ? lab[1] : 0;
     }
     free(slot);
     return n;
@@ -1502,11 +1599,15 @@ static inline void tri_box_plane(const double *V, const int32_t *ta, double *box
  * cell; group g is gv[gs[g]..gs[g+1]]): the sheets that meet there. Writes
  * up to cap pairs (a < b, possibly repeated) to pairs and returns their
  * number (more than cap: call again with more room), -1 when out of memory. */
-MC_EXPORT i64 sn_guard_pairs(const double *V, const int32_t *tri, i64 nt, const i64 *vts, const int32_t *vt,
-                             const i64 *gs, const int32_t *gv, i64 g0, i64 g1, int32_t *pairs, i64 cap)
+MC_EXPORT i64 sn_guard_pairs(const double *V, const int32_t *tri, i64 nt, i64 nvs, const i64 *vts,
+                             const int32_t *vt, const i64 *gs, const int32_t *gv, i64 g0, i64 g1, int32_t *pairs,
+                             i64 cap)
 {
     enum { MAXL = 1024 };
     int32_t *loc = (int32_t *)malloc(MAXL * sizeof(int32_t));
+    /* fan[i]: bit m set when triangle loc[i] is on the group's m-th vertex and
+     * that vertex is a split cell's copy (m < 32) */
+    uint32_t fan[MAXL];
     double(*box)[6] = malloc(MAXL * sizeof *box), (*pl)[5] = malloc(MAXL * sizeof *pl);
     /* membership stamps: tstamp[t] == g - g0 + 1 when triangle t is listed for group g */
     int32_t *tstamp = (int32_t *)calloc((size_t)nt, sizeof(int32_t));
@@ -1521,19 +1622,32 @@ MC_EXPORT i64 sn_guard_pairs(const double *V, const int32_t *tri, i64 nt, const 
     for (i64 g = g0; g < g1; g++) {
         int32_t mark = (int32_t)(g - g0 + 1);
         int nl = 0;
-        for (i64 i = gs[g]; i < gs[g + 1]; i++)
+        for (i64 i = gs[g]; i < gs[g + 1]; i++) {
+            uint32_t bit = (gv[i] < nvs && i - gs[g] < 32) ? 1u << (i - gs[g]) : 0;
             for (i64 e = vts[gv[i]]; e < vts[gv[i] + 1]; e++) {
                 int32_t t = vt[e];
-                if (tstamp[t] != mark && nl < MAXL) {
+                if (tstamp[t] != mark) {
+                    if (nl == MAXL)
+                        continue;
                     tstamp[t] = mark;
                     tri_box_plane(V, tri + 3 * (i64)t, box[nl], pl[nl]);
+                    fan[nl] = bit;
                     loc[nl++] = t;
+                } else if (bit) {
+                    for (int k = nl - 1; k >= 0; k--)
+                        if (loc[k] == t) {
+                            fan[k] |= bit;
+                            break;
+                        }
                 }
             }
+        }
         for (int i = 0; i < nl; i++) {
             const int32_t *ta = tri + 3 * (i64)loc[i];
             const double *bi = box[i];
             for (int j = i + 1; j < nl; j++) {
+                if (fan[i] & fan[j]) /* one copy's own fan: a fold of one sheet, not sheets crossing */
+                    continue;
                 const double *bj = box[j];
                 if ((bj[0] > bi[3]) | (bj[3] < bi[0]) | (bj[1] > bi[4]) | (bj[4] < bi[1]) | (bj[2] > bi[5]) |
                     (bj[5] < bi[2]))

@@ -77,9 +77,11 @@ _build_table = kernel("sn_build_table", [U8])
 _emit = kernel("sn_emit", [PTR, i64, i64, i64, i64, U16, i64, i64, U8, i64, i64, U8, I64, I64, I64, i64,
                            F32, I32, U8, I32, U16, U8, I64, I64, I32, I32, I32, F64, I64, I32, I64], i64)
 _incidence = kernel("sn_incidence", [I32, i64, i64, I64, I32])
-_stencil = kernel("sn_stencil", [I32, U16, I64, I32, i64, i64, U8, I32, U8])
-_smooth_pass = kernel("sn_smooth_pass", [F32, F32, I64, U8, I32, I32, U8, f64, f64, i64, i64])
-_transform = kernel("sn_transform", [F32, F64, F64, F64, i64, i64])
+_stencil = kernel("sn_stencil", [I32, U16, I64, I32, i64, i64, U8, I32, I32, U8])
+_smooth_pass = kernel("sn_smooth_pass", [F32, F32, I32, I64, U8, I32, I32, U8, f64, f64, i64, i64])
+#: Stencil slots per vertex in the smoothing passes (SW in surface_nets.c).
+_STENCIL_WIDTH = 6
+_transform = kernel("sn_transform", [F32, i64, F64, F64, F64, i64, i64])
 _place = kernel("sn_place", [F64, i64, I32, I32, F64, F64, f64, i64, i64])
 _triangulate = kernel("sn_triangulate", [F64, I32, U16, U8, i64, I64, i64, I32, I64, i64, i64, I32, U16])
 _quarters = kernel("sn_quarters", [I32, I64, I64, I32, i64, i64, i64, I32, U16])
@@ -427,19 +429,23 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
     inc = np.empty(4 * nq, np.int32)
     _incidence(quad, nq, nvs, start, inc)
     x = pos
-    raw_pos = pos.copy() if not raw and smoothing_iterations > 0 else None
-    pos = None
+    raw_pos = None
     if not raw and smoothing_iterations > 0:
+        raw_pos = pos
+        x = np.zeros((nvs, 4), np.float32)  # (4 floats a vertex: one load per neighbour)
+        x[:, :3] = pos
         scount = np.empty(nvs, np.uint8)
         nb = np.empty(len(inc), np.int32)
-        parallel(lambda a, b: _stencil(quad, qlab, start, inc, a, b, scount, nb, vflag), nvs, min_items=1 << 15)
+        pack = np.empty(_STENCIL_WIDTH * nvs, np.int32)
+        parallel(lambda a, b: _stencil(quad, qlab, start, inc, a, b, scount, pack, nb, vflag), nvs,
+                 min_items=1 << 15)
         mu = 1.0 / (pass_band - 1.0 / relaxation)
         y = np.empty_like(x)
         for w in [relaxation, mu] * int(smoothing_iterations):
-            parallel(lambda a, b: _smooth_pass(x, y, start, scount, nb, vcell, vflag, w, BOX, a, b), nvs,
+            parallel(lambda a, b: _smooth_pass(x, y, pack, start, scount, nb, vcell, vflag, w, BOX, a, b), nvs,
                      min_items=1 << 15)
             x, y = y, x
-        y = nb = scount = None
+        y = nb = scount = pack = None
     t_smooth = time.perf_counter()
 
     # World coordinates.
@@ -447,7 +453,7 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
     M = np.ascontiguousarray(A[:3, :3][:, list(perm)])
     tvec = np.ascontiguousarray(A[:3, 3])
     V = np.empty((nvs + ntv, 3), np.float64)
-    parallel(lambda a, b: _transform(x, V, M, tvec, a, b), nvs, min_items=1 << 16)
+    parallel(lambda a, b: _transform(x, x.shape[1], V, M, tvec, a, b), nvs, min_items=1 << 16)
     x = None
 
     def place(V):
@@ -468,6 +474,8 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
     else:
         qflip = False
 
+    t_place = time.perf_counter()
+
     # Volume: offsets per label pair so that every label has its voxel volume.
     target = np.zeros(nlab + 1)
     target[1:] = sel_counts * abs(float(_det3(A[:3, :3])))
@@ -475,12 +483,15 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
     if not raw and preserve_volume and smoothing_iterations > 0 and nlab:
         V, sweeps = match_volumes(V, T, tl, quad, qlab, start, inc, vflag, nvs, nlab, target, sel_counts,
                                    -1.0 if qflip else 1.0, MAX_OFFSET_VOXELS * float(volume.spacing.min()), place)
+    t_volume = time.perf_counter()
     groups = cell_groups(nvs, len(V), tv_anchor, vflag, vcell)
     if raw_pos is not None:
         V, rounds, back = guard(V, T, nvs, tv_anchor, groups, raw_pos, M, tvec, place)
         stats.update(guard_rounds=rounds, guard_vertices=back)
     stats.update(volume_steps=sweeps, seconds_extract=round(t_extract - t_start, 4),
                  seconds_smooth=round(t_smooth - t_extract, 4),
+                 seconds_triangulate=round(t_place - t_smooth, 4), seconds_volume=round(t_volume - t_place, 4),
+                 seconds_guard=round(time.perf_counter() - t_volume, 4),
                  seconds_total=round(time.perf_counter() - t_start, 4))
     return LabelSurfaces(V, T, tl, sel.astype(np.int64), sel_counts.astype(np.int64),
                          abs(float(_det3(A[:3, :3]))), stats, raw=bool(raw or smoothing_iterations <= 0),

@@ -8,15 +8,21 @@
   have d = 0), so every shared vertex stays shared and two labels' common
   boundary moves as one. The offsets solve the linear system ``K d =
   voxel volume - mesh volume`` (K from the vertices' label area vectors,
-  conjugate gradients in plain numpy); two or three Newton steps match
-  every label of at least MIN_MATCHED_VOXELS voxels within VOLUME_RTOL
-  (specks smaller than that keep what smoothing made of them).
+  conjugate gradients in plain numpy). The first Newton step moves every
+  label; the later ones (VOLUME_STEPS in all) only the labels still more
+  than VOLUME_RTOL off, which after the first are a few small ones, so they
+  solve only those labels' block of K and move only the vertices on their
+  quads. Steps stop when every label of at least MIN_MATCHED_VOXELS voxels
+  is within VOLUME_RTOL (specks smaller than that keep what smoothing made
+  of them).
 * **Crossing guard.** Split and fat cells are where sheets meet at a point
   or an edge; smoothing moves each sheet on its own and, rarely, through
   another (a label one voxel thick pinched between two others). The
-  triangles on each such cell are tested against each other; around a
-  crossing the extracted positions come back, a ring wider each round,
-  until nothing crosses. The unsmoothed surface needs only this local test
+  triangles on each such cell are tested against each other (except pairs
+  on one copy's own fan, which can only fold that one sheet, as anywhere
+  else on the mesh, and which the full check of every written mesh sees);
+  around a crossing the extracted positions come back, a ring wider each
+  round, until nothing crosses. The unsmoothed surface needs only this local test
   (see :meth:`mcube.stages.surface_nets.LabelSurfaces.check`).
 """
 from __future__ import annotations
@@ -44,9 +50,10 @@ _DENSE_MAX = 2048
 _label_volumes = kernel("sn_label_volumes", [F64, I32, U16, F64, i64, i64, F64])
 _quad_areas = kernel("sn_quad_areas", [F64, I32, i64, i64, F64])
 _volume_matrix = kernel("sn_volume_matrix", [F64, U16, I64, I32, U8, i64, i64, i64, I64, F64, i64], i64)
-_offset = kernel("sn_offset", [F64, F64, F64, U16, I64, I32, U8, F64, i64, i64])
+_offset = kernel("sn_offset", [F64, F64, U16, I64, I32, U8, F64, i64, i64])
+_offset_some = kernel("sn_offset_some", [F64, F64, U16, I64, I32, U8, F64, I32, i64])
 _vertex_triangles = kernel("sn_vertex_triangles", [I32, i64, i64, I64, I32], i64)
-_guard_pairs = kernel("sn_guard_pairs", [F64, I32, i64, I64, I32, I64, I32, i64, i64, I32, i64], i64)
+_guard_pairs = kernel("sn_guard_pairs", [F64, I32, i64, i64, I64, I32, I64, I32, i64, i64, I32, i64], i64)
 
 
 def volumes(V, T, dense, nlab, o=None):
@@ -135,8 +142,9 @@ def _solve_spd(K, b, rtol=1e-10, maxiter=None):
 
 
 def match_volumes(V, T, tl, quad, qlab, start, inc, vflag, nvs, nlab, target, counts, sign, dmax, place):
-    """Offsets per label (Newton steps on the linear map K) until each label
-    of at least MIN_MATCHED_VOXELS voxels has its voxel volume."""
+    """Offsets per label (Newton steps on the linear map K, applied to V in
+    place) until each label of at least MIN_MATCHED_VOXELS voxels has its
+    voxel volume."""
     active = np.flatnonzero(counts >= MIN_MATCHED_VOXELS) + 1
     if not len(active):
         return V, 0
@@ -145,27 +153,44 @@ def match_volumes(V, T, tl, quad, qlab, start, inc, vflag, nvs, nlab, target, co
     parallel(lambda a, b: _quad_areas(V, quad, a, b, N), nq, min_items=1 << 16)
     K = _volume_matrix_of(N, qlab, start, inc, vflag, nvs, nlab)
     K = K[np.ix_(active, active)] if isinstance(K, np.ndarray) else K[active][:, active].tocsr()
-    spare = np.empty_like(V)
     steps = 0
     for steps in range(1, VOLUME_STEPS + 1):
         vol = volumes(V, T, tl, nlab)
         err = (target - vol)[active]
-        if np.all(np.abs(err) <= VOLUME_RTOL * target[active]):
+        miss = np.abs(err) > VOLUME_RTOL * target[active]
+        if not miss.any():
             steps -= 1
             break
         d = np.zeros(nlab + 1)
-        d[active] = sign * np.clip(_solve_spd(K, err), -dmax, dmax)
-        if steps > 1:
-            parallel(lambda a, b: _quad_areas(V, quad, a, b, N), nq, min_items=1 << 16)
-        parallel(lambda a, b: _offset(V, spare, N, qlab, start, inc, vflag, d, a, b), nvs, min_items=1 << 15)
-        spare[nvs:] = V[nvs:]
-        V, spare = spare, V
+        if steps == 1:  # every matched label moves
+            d[active] = sign * np.clip(_solve_spd(K, err), -dmax, dmax)
+            parallel(lambda a, b: _offset(V, N, qlab, start, inc, vflag, d, a, b), nvs, min_items=1 << 15)
+        else:
+            # Later steps move only the labels still off (after the first
+            # step, a few small ones), along the same normals: their block of
+            # K, and only the vertices on their quads.
+            sub = np.flatnonzero(miss)
+            Ks = K[np.ix_(sub, sub)] if isinstance(K, np.ndarray) else K[sub][:, sub].tocsr()
+            d[active[sub]] = sign * np.clip(_solve_spd(Ks, err[sub]), -dmax, dmax)
+            moving = np.zeros(nlab + 1, bool)
+            moving[active[sub]] = True
+            on = moving[qlab[:, 0]] | moving[qlab[:, 1]]
+            verts = np.unique(quad[on]).astype(np.int32)
+            _offset_some(V, N, qlab, start, inc, vflag, d, verts, len(verts))
         place(V)
     return V, steps
 
 
-def crossings(V, T, vts, vt, gs, gv):
-    """Crossing triangle pairs (K, 2) around the vertex groups (gs, gv)."""
+def crossings(V, T, vts, vt, gs, gv, nvs=0):
+    """Crossing triangle pairs (K, 2) around the vertex groups (gs, gv).
+
+    With ``nvs`` (vertices below it are smoothed ones, so a group's vertex
+    below it is a split cell's copy), pairs on one copy's own fan are left
+    out: they can only fold that sheet, as anywhere else on the mesh (which
+    the full check of every written mesh sees), while the guard is for sheets
+    crossing each other. Without it every pair is tested (the unsmoothed
+    surface's verdict).
+    """
     ng = len(gs) - 1
     if ng <= 0:
         return np.zeros((0, 2), np.int32)
@@ -174,7 +199,7 @@ def crossings(V, T, vts, vt, gs, gv):
         cap = 64
         while True:
             out = np.empty((cap, 2), np.int32)
-            n = _guard_pairs(V, T, len(T), vts, vt, gs, gv, a, b, out, cap)
+            n = _guard_pairs(V, T, len(T), nvs, vts, vt, gs, gv, a, b, out, cap)
             if n < 0:
                 raise MemoryError("surface nets: out of memory")
             if n <= cap:
@@ -250,7 +275,7 @@ def guard(V, T, nvs, tv_anchor, groups, raw_pos, M, tvec, place):
     back = np.zeros(nvs, bool)
     rounds = 0
     for rounds in range(1, GUARD_ROUNDS + 1):
-        pairs = crossings(V, T, vts, vt, gs, gv)
+        pairs = crossings(V, T, vts, vt, gs, gv, nvs)
         if not len(pairs):
             return V, rounds - 1, int(back.sum())
         hit = smoothing_ids(np.unique(T[pairs.ravel()].ravel()))
