@@ -465,3 +465,36 @@ def test_portable_smoothing_pass_matches_the_vector_one(tmp_path):
         outs.append(y[:, :3])
     assert np.array_equal(outs[0], outs[1])
     assert np.all(np.isfinite(outs[0])) and not np.array_equal(outs[0], x[:, :3])
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_one_interface_stencil_shortcut_finds_the_general_neighbours(seed, monkeypatch):
+    """sn_stencil's shortcut for vertices on one interface (the next corner of
+    each quad round the fan) gives the same neighbours, and the same
+    junction flags, as its general search, on random multi-label maps with
+    self-touching labels, junctions and fat cells."""
+    from mcube.stages import surface_nets as sn
+
+    calls = []
+    kernel = sn._stencil
+    monkeypatch.setattr(sn, "_stencil", lambda *a: (calls.append(a), kernel(*a))[1])
+    rng = np.random.default_rng(seed)
+    lab = rng.integers(0, 4, (14, 15, 16)).astype(np.uint8)
+    lab[3:11, 3:11, 3:12] = np.where(rng.random((8, 8, 9)) < 0.7, 5, lab[3:11, 3:11, 3:12])
+    label_surfaces(Volume(lab, np.diag([0.8, 0.9, 1.3, 1.0]), kind="labels"))
+    quad, qlab, start, inc = calls[0][:4]
+    nvs, width = len(start) - 1, sn._STENCIL_WIDTH
+    out = {}
+    for general in (0, 1):
+        count = np.empty(nvs, np.uint8)
+        pack = np.empty(width * nvs, np.int32)
+        nb = np.empty(len(inc), np.int32)
+        flag = (calls[0][-1] & 3).astype(np.uint8)
+        kernel(quad, qlab, start, inc, 0, nvs, general, count, pack, nb, flag)
+        sets = [sorted(pack[width * v:width * v + c]) if c <= width else sorted(nb[start[v]:start[v] + c])
+                for v, c in enumerate(count.tolist())]
+        out[general] = (count, flag, sets)
+    assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
+    assert out[0][2] == out[1][2]
+    one = (out[0][1] & 4) == 0  # on one interface: where the shortcut applies
+    assert 0.25 * nvs < np.count_nonzero(one) < nvs

@@ -959,11 +959,49 @@ static inline uint32_t pair_key(u16 a, u16 b) { return a < b ? ((uint32_t)a << 1
  * pack (up to SW of them) or nb[start[v] ..] (more: room for one per
  * incident quad, exactly what a manifold fan has; a fat cell's centre, whose
  * quads do not form one fan, keeps the first ones), their number to
- * count[v]; junction vertices get bit 4 in vflag. */
+ * count[v]; junction vertices get bit 4 in vflag. general: no shortcut for
+ * vertices on one interface (the same neighbours, in another order; tests). */
 MC_EXPORT void sn_stencil(const int32_t *quad, const u16 *qlab, const i64 *start, const int32_t *inc, i64 v0, i64 v1,
-                          u8 *count, int32_t *pack, int32_t *nb, u8 *vflag)
+                          i64 general, u8 *count, int32_t *pack, int32_t *nb, u8 *vflag)
 {
     for (i64 v = v0; v < v1; v++) {
+        const i64 e0 = start[v], e1 = start[v + 1];
+        if (!general && e1 > e0 && e1 - e0 <= SW && (vflag[v] & 3) != 1) {
+            /* A vertex on one interface (all its quads between the same two
+             * labels) lies on one fan of each of its two labels' closed,
+             * vertex-manifold meshes: going round the fan, each neighbour is
+             * the corner after v in exactly one quad (orientation taken for
+             * the pair's first label). Checked here (distinct, and the
+             * corners before v the same vertices); else the general search
+             * below. */
+            u16 a0 = qlab[2 * (inc[e0] >> 2)], b0 = qlab[2 * (inc[e0] >> 2) + 1];
+            int32_t *o = pack + SW * v;
+            int k = 0, one = 1;
+            i64 sum_next = 0, sum_prev = 0, xor_next = 0, xor_prev = 0;
+            for (i64 e = e0; e < e1 && one; e++) {
+                i64 q = inc[e] >> 2;
+                int i = inc[e] & 3;
+                u16 fr = qlab[2 * q], bk = qlab[2 * q + 1];
+                one = (fr == a0 && bk == b0) || (fr == b0 && bk == a0);
+                int ahead = fr == a0 ? 1 : 3;
+                int32_t nx = quad[4 * q + ((i + ahead) & 3)], pv = quad[4 * q + ((i + 4 - ahead) & 3)];
+                o[k++] = nx;
+                sum_next += nx;
+                sum_prev += pv;
+                xor_next ^= nx;
+                xor_prev ^= pv;
+            }
+            int dup = 0; /* (a degenerate quad can make one vertex the next corner twice) */
+            for (int x = 1; x < k; x++)
+                for (int y = 0; y < x; y++)
+                    dup |= o[x] == o[y];
+            if (one && !dup && sum_next == sum_prev && xor_next == xor_prev) {
+                for (; k < SW; k++)
+                    o[k] = (int32_t)v;
+                count[v] = (u8)(e1 - e0);
+                continue;
+            }
+        }
         int32_t un[64];
         uint32_t uk[64];
         u8 ujunc[64];

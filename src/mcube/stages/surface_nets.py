@@ -51,7 +51,7 @@ from numpy.ctypeslib import ndpointer
 
 from ..errors import UsageError
 from ..model import Mesh, Volume
-from ..native import F64, I32, I64, U8, f64, i64, kernel, parallel
+from ..native import F64, I32, I64, U8, f64, i64, kernel, parallel, threads
 from .surface_nets_post import cell_groups, crossings, guard, incidence, match_volumes, volumes
 
 U16 = ndpointer(dtype=np.uint16, flags="C_CONTIGUOUS")
@@ -77,7 +77,7 @@ _build_table = kernel("sn_build_table", [U8])
 _emit = kernel("sn_emit", [PTR, i64, i64, i64, i64, U16, i64, i64, U8, i64, i64, U8, I64, I64, I64, i64,
                            F32, I32, U8, I32, U16, U8, I64, I64, I32, I32, I32, F64, I64, I32, I64], i64)
 _incidence = kernel("sn_incidence", [I32, i64, i64, I64, I32])
-_stencil = kernel("sn_stencil", [I32, U16, I64, I32, i64, i64, U8, I32, I32, U8])
+_stencil = kernel("sn_stencil", [I32, U16, I64, I32, i64, i64, i64, U8, I32, I32, U8])
 _smooth_pass = kernel("sn_smooth_pass", [F32, F32, I32, I64, U8, I32, I32, U8, f64, f64, i64, i64])
 #: Stencil slots per vertex in the smoothing passes (SW in surface_nets.c).
 _STENCIL_WIDTH = 6
@@ -90,6 +90,9 @@ _label_mesh = kernel("sn_label_mesh", [F64, I32, I64, i64, i64, I32, I64, F64], 
 _histogram = kernel("sn_histogram", [PTR, i64, i64, i64, i64, i64, I64], i64)
 _minmax = kernel("sn_minmax", [PTR, i64, i64, i64, I64])
 
+#: Layer ranges per thread in the extraction passes (structures are unevenly
+#: spread over the layers; a thread that finishes takes the next range).
+_SPLIT = 4
 #: Label ranges up to this size are counted with a histogram (else numpy.unique).
 _HIST_MAX = 1 << 24
 
@@ -387,7 +390,7 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
     layer = np.zeros((N0, 5), np.int64)
 
     parallel(lambda a, b: _ok(_classify(ptr, code, n0, n1, n2, lut, lut_min, lut_size, tab, a, b, cellbyte, row_nv,
-                                        row_nq, layer)), N0)
+                                        row_nq, layer)), N0, chunks=_SPLIT * threads())
     row_vbase = np.zeros(N0 * N1 + 1, np.int64)
     np.cumsum(row_nv, out=row_vbase[1:])
     row_qbase = np.zeros(N0 * N1 + 1, np.int64)
@@ -420,7 +423,8 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
 
     parallel(lambda a, b: _ok(_emit(ptr, code, n0, n1, n2, lut, lut_min, lut_size, tab, a, b, cellbyte, row_vbase,
                                     row_qbase, fb, nvs, pos, vcell, vflag, quad, qlab, qflag, fat_cell, fat_v, fat_gof,
-                                    tv_anchor, tv_toward, tv_off, fat_qoff, fat_q, fat_x)), N0)
+                                    tv_anchor, tv_toward, tv_off, fat_qoff, fat_q, fat_x)), N0,
+             chunks=_SPLIT * threads())
     cellbyte = row_vbase = row_qbase = row_nv = row_nq = None  # (one byte per cell: not needed any more)
     t_extract = time.perf_counter()
 
@@ -437,7 +441,7 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
         scount = np.empty(nvs, np.uint8)
         nb = np.empty(len(inc), np.int32)
         pack = np.empty(_STENCIL_WIDTH * nvs, np.int32)
-        parallel(lambda a, b: _stencil(quad, qlab, start, inc, a, b, scount, pack, nb, vflag), nvs,
+        parallel(lambda a, b: _stencil(quad, qlab, start, inc, a, b, 0, scount, pack, nb, vflag), nvs,
                  min_items=1 << 15)
         mu = 1.0 / (pass_band - 1.0 / relaxation)
         y = np.empty_like(x)
