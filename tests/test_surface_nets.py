@@ -498,3 +498,24 @@ def test_one_interface_stencil_shortcut_finds_the_general_neighbours(seed, monke
     assert out[0][2] == out[1][2]
     one = (out[0][1] & 4) == 0  # on one interface: where the shortcut applies
     assert 0.25 * nvs < np.count_nonzero(one) < nvs
+
+
+def test_guard_puts_back_sheets_that_smoothing_made_cross(monkeypatch):
+    """Banded noise (five labels, thin and pinched layers; of 40 seeds, this
+    one's smoothing makes sheets cross, 14 face pairs by the exact check):
+    the guard puts back enough of the extracted surface that every label's
+    full check is clean again."""
+    from scipy import ndimage
+
+    from mcube.stages import surface_nets as sn
+
+    rng = np.random.default_rng(24)
+    f = ndimage.gaussian_filter(rng.standard_normal((36, 36, 36)), 1.2)
+    lab = np.digitize(f, np.quantile(f, [0.3, 0.45, 0.55, 0.7])).astype(np.uint8)
+    vol = Volume(lab, np.diag([1.0, 1.0, 1.0, 1.0]), kind="labels")
+    s = label_surfaces(vol)
+    assert s.stats["guard_vertices"] > 0
+    assert all(s.check(int(v), full=True).print_ready for v in s.labels)
+    monkeypatch.setattr(sn, "guard", lambda V, *a: (V, 0, 0))
+    unguarded = label_surfaces(vol)
+    assert sum(unguarded.check(int(v), full=True).self_intersections for v in unguarded.labels) > 0

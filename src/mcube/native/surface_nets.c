@@ -1532,22 +1532,47 @@ MC_EXPORT i64 sn_volume_matrix(const double *Nq, const u16 *qlab, const i64 *sta
 
 /* ---- the guard: crossings near split and fat cells --------------------- */
 
-/* Vertex -> triangle incidence (CSR, in triangle order). */
-MC_EXPORT i64 sn_vertex_triangles(const int32_t *tri, i64 nt, i64 nv, i64 *start, int32_t *list)
+/* Vertex -> triangle incidence (CSR, in triangle order) of the vertices v
+ * with want[v] (the others get empty lists), into list (room for cap
+ * entries). Returns the number of entries (more than cap: nothing written
+ * to list, call again with that much room), -1 when out of memory. One scan
+ * of the triangles appends the wanted corners without a branch (few of the
+ * vertices are wanted, at random: a branch would mispredict on each), then
+ * a counting sort of those. */
+MC_EXPORT i64 sn_vertex_triangles(const int32_t *tri, i64 nt, i64 nv, const u8 *want, i64 *start, int32_t *list,
+                                  i64 cap)
 {
+    if (cap < 1)
+        cap = 1;
+    uint64_t *buf = (uint64_t *)malloc((size_t)cap * sizeof(uint64_t));
+    if (!buf)
+        return -1;
+    i64 n = 0;
+    for (i64 i = 0; i < 3 * nt; i++) {
+        int32_t v = tri[i];
+        buf[n < cap ? n : cap - 1] = ((uint64_t)(uint32_t)v << 32) | (uint64_t)(i / 3);
+        n += want[v];
+    }
+    if (n > cap) {
+        free(buf);
+        return n;
+    }
     memset(start, 0, (size_t)(nv + 1) * sizeof(i64));
-    for (i64 i = 0; i < 3 * nt; i++)
-        start[tri[i] + 1]++;
+    for (i64 k = 0; k < n; k++)
+        start[(buf[k] >> 32) + 1]++;
     for (i64 v = 0; v < nv; v++)
         start[v + 1] += start[v];
     i64 *fill = (i64 *)malloc((size_t)nv * sizeof(i64));
-    if (!fill)
+    if (!fill) {
+        free(buf);
         return -1;
+    }
     memcpy(fill, start, (size_t)nv * sizeof(i64));
-    for (i64 i = 0; i < 3 * nt; i++)
-        list[fill[tri[i]]++] = (int32_t)(i / 3);
+    for (i64 k = 0; k < n; k++)
+        list[fill[buf[k] >> 32]++] = (int32_t)(buf[k] & 0xffffffffu);
     free(fill);
-    return 0;
+    free(buf);
+    return n;
 }
 
 static inline double orient(const double *a, const double *b, const double *c, const double *d)

@@ -221,7 +221,7 @@ class LabelSurfaces:
             return 0
         with self._lock:  # one test for all labels (the pairs are cached)
             if self._pairs is None:
-                vts, vt = incidence(self.vertices, self.triangles)
+                vts, vt = incidence(self.vertices, self.triangles, self.groups[1])
                 self._pairs = crossings(self.vertices, self.triangles, vts, vt, *self.groups)
         pairs = self._pairs
         if label is None or not len(pairs):
@@ -490,7 +490,7 @@ def label_surfaces(volume: Volume, labels=None, *, smoothing_iterations: int = D
     t_volume = time.perf_counter()
     groups = cell_groups(nvs, len(V), tv_anchor, vflag, vcell)
     if raw_pos is not None:
-        V, rounds, back = guard(V, T, nvs, tv_anchor, groups, raw_pos, M, tvec, place)
+        V, rounds, back = guard(V, T, nvs, tv_anchor, groups, raw_pos, M, tvec, place, quad, start, inc)
         stats.update(guard_rounds=rounds, guard_vertices=back)
     stats.update(volume_steps=sweeps, seconds_extract=round(t_extract - t_start, 4),
                  seconds_smooth=round(t_smooth - t_extract, 4),

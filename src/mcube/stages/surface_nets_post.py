@@ -52,7 +52,7 @@ _quad_areas = kernel("sn_quad_areas", [F64, I32, i64, i64, F64])
 _volume_matrix = kernel("sn_volume_matrix", [F64, U16, I64, I32, U8, i64, i64, i64, I64, F64, i64], i64)
 _offset = kernel("sn_offset", [F64, F64, U16, I64, I32, U8, F64, i64, i64])
 _offset_some = kernel("sn_offset_some", [F64, F64, U16, I64, I32, U8, F64, I32, i64])
-_vertex_triangles = kernel("sn_vertex_triangles", [I32, i64, i64, I64, I32], i64)
+_vertex_triangles = kernel("sn_vertex_triangles", [I32, i64, i64, U8, I64, I32, i64], i64)
 _guard_pairs = kernel("sn_guard_pairs", [F64, I32, i64, i64, I64, I32, I64, I32, i64, i64, I32, i64], i64)
 
 
@@ -230,7 +230,18 @@ def cell_groups(nvs, nv, tv_anchor, vflag, vcell):
     return _groups(keys[order], verts[order])
 
 
-def guard(V, T, nvs, tv_anchor, groups, raw_pos, M, tvec, place):
+def _gather(starts, values, keys):
+    """values[starts[k]:starts[k + 1]] for every k of keys, concatenated (CSR lists)."""
+    lo, hi = starts[keys], starts[keys + 1]
+    n = hi - lo
+    total = int(n.sum())
+    if not total:
+        return values[:0]
+    first = np.repeat(lo - np.concatenate([[0], np.cumsum(n)[:-1]]), n)
+    return values[first + np.arange(total)]
+
+
+def guard(V, T, nvs, tv_anchor, groups, raw_pos, M, tvec, place, quad, start, inc):
     """Put back the unsmoothed positions where smoothing made sheets cross.
 
     Split and fat cells are where sheets meet at a point or an edge;
@@ -239,38 +250,24 @@ def guard(V, T, nvs, tv_anchor, groups, raw_pos, M, tvec, place):
     vertices, are tested against each other; the vertices of crossing
     triangles, and a ring around them growing each round, go back to their
     extracted positions (which cannot cross: every 2x2x2 configuration is
-    checked), until none cross. Returns (V, rounds, vertices put back).
+    checked), until none cross. Rings grow through the quads (start, inc:
+    vertex -> quad corner incidence; an extra vertex counts as its fat cell's
+    centre, whose quads carry every triangle of the cell), so only the
+    groups' vertices need their triangles listed. Returns (V, rounds,
+    vertices put back).
     """
-    nv = len(V)
     gs, gv = groups
     if len(gs) <= 1:
         return V, 0, 0
-    vts, vt = incidence(V, T)
-    aorder = np.argsort(tv_anchor, kind="stable")
-    anchors = tv_anchor[aorder]
-
-    def extras_of(verts):
-        """The extra vertices of the fat cells whose centres are among verts."""
-        a = np.searchsorted(anchors, verts, "left")
-        b = np.searchsorted(anchors, verts, "right")
-        n = b - a
-        if not n.sum():
-            return np.zeros(0, np.int64)
-        first = np.repeat(a - np.concatenate([[0], np.cumsum(n)[:-1]]), n)
-        return nvs + aorder[first + np.arange(int(n.sum()))]
-
-    def tris_of(verts):
-        """Triangles on any of the given vertices (through the incidence lists)."""
-        lo, hi = vts[verts], vts[verts + 1]
-        n = hi - lo
-        if not n.sum():
-            return np.zeros(0, np.int64)
-        first = np.repeat(lo - np.concatenate([[0], np.cumsum(n)[:-1]]), n)
-        return np.unique(vt[first + np.arange(int(n.sum()))])
+    vts, vt = incidence(V, T, gv)
 
     def smoothing_ids(verts):
-        verts = np.where(verts >= nvs, tv_anchor[np.maximum(verts - nvs, 0)], verts)
-        return np.unique(verts[verts < nvs])
+        """Vertices as smoothed ones: an extra vertex is its fat cell's centre."""
+        return np.where(verts >= nvs, tv_anchor[np.maximum(verts - nvs, 0)], verts)
+
+    def quad_ring(verts):
+        """The corners of the quads on any of the given smoothed vertices."""
+        return np.unique(quad[_gather(start, inc, verts) >> 2].ravel())
 
     back = np.zeros(nvs, bool)
     rounds = 0
@@ -278,19 +275,19 @@ def guard(V, T, nvs, tv_anchor, groups, raw_pos, M, tvec, place):
         pairs = crossings(V, T, vts, vt, gs, gv, nvs)
         if not len(pairs):
             return V, rounds - 1, int(back.sum())
-        hit = smoothing_ids(np.unique(T[pairs.ravel()].ravel()))
+        hit = np.unique(smoothing_ids(T[pairs.ravel()].ravel()))
         for _ in range(rounds):  # grow: one ring more each round
-            ring = T[tris_of(np.concatenate([hit, extras_of(hit)]))].ravel()
-            hit = np.union1d(hit, smoothing_ids(np.unique(ring)))
+            hit = np.union1d(hit, quad_ring(hit))
         new = hit[~back[hit]]
         back[hit] = True
         p = raw_pos[new].astype(np.float64)
         V[new] = p[:, :1] * M[:, 0] + p[:, 1:2] * M[:, 1] + p[:, 2:] * M[:, 2] + tvec  # (no BLAS call)
         place(V)
-        # check again around the groups that touch a put-back vertex
-        near = np.zeros(nv, bool)
-        near[np.unique(T[tris_of(np.concatenate([new, extras_of(new)]))].ravel())] = True
-        sel = np.flatnonzero(np.add.reduceat(near[gv].astype(np.int64), gs[:-1]) > 0)
+        # check again around the groups that touch a put-back vertex or its ring
+        near = np.zeros(nvs, bool)
+        near[new] = True
+        near[quad_ring(new)] = True
+        sel = np.flatnonzero(np.add.reduceat(near[smoothing_ids(gv)].astype(np.int64), gs[:-1]) > 0)
         gs_new = np.concatenate([[0], np.cumsum(gs[sel + 1] - gs[sel])]).astype(np.int64)
         gv = np.concatenate([gv[gs[k]:gs[k + 1]] for k in sel]).astype(np.int32) if len(sel) else gv[:0]
         gs = gs_new
@@ -299,11 +296,18 @@ def guard(V, T, nvs, tv_anchor, groups, raw_pos, M, tvec, place):
     return V, rounds, int(back.sum())
 
 
-
-def incidence(V, T):
-    """Vertex -> triangle incidence (CSR starts, triangle ids)."""
+def incidence(V, T, verts):
+    """Vertex -> triangle incidence (CSR starts over all vertices, triangle
+    ids) of the given vertices (the others get empty lists)."""
+    want = np.zeros(len(V), np.uint8)
+    want[verts] = 1
     vts = np.empty(len(V) + 1, np.int64)
-    vt = np.empty(3 * len(T), np.int32)
-    if _vertex_triangles(T, len(T), len(V), vts, vt) < 0:
-        raise MemoryError("surface nets: out of memory")
-    return vts, vt
+    cap = 12 * len(verts) + 64
+    while True:
+        vt = np.empty(cap, np.int32)
+        n = _vertex_triangles(T, len(T), len(V), want, vts, vt, cap)
+        if n < 0:
+            raise MemoryError("surface nets: out of memory")
+        if n <= cap:
+            return vts, vt[:n]
+        cap = n
