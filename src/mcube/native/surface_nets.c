@@ -1448,12 +1448,6 @@ MC_EXPORT i64 sn_volume_matrix(const double *Nq, const u16 *qlab, const i64 *sta
     for (i64 i = 0; i < size; i++)
         slot[i] = -1;
     i64 n = 0;
-    /* the previous vertex's labels and their entries: most vertices lie on
-     * the same interface as the one before (emission order), so its entries
-     * are reused without a table lookup */
-    u16 plab[2] = {0, 0};
-    i64 pslot[3] = {-1, -1, -1};
-    int pnl = -1;
     for (i64 v = v0; v < v1; v++) {
         if (vflag[v] & 3)
             continue;
@@ -1486,18 +1480,6 @@ MC_EXPORT i64 sn_volume_matrix(const double *Nq, const u16 *qlab, const i64 *sta
         }
         if (W <= 0)
             continue;
-        if (nl <= 2 && nl == pnl && lab[0] == plab[0] && (nl < 2 || lab[1] == plab[1])) {
-            /* same entries as the previous vertex, in the same order */
-            int m = 0;
-            for (int a = 0; a < nl; a++)
-                for (int b = 0; b < nl; b++) {
-                    if (lab[a] > lab[b])
-                        continue;
-                    val[pslot[m++]] += (S[a][0] * S[b][0] + S[a][1] * S[b][1] + S[a][2] * S[b][2]) / (4 * W);
-                }
-            continue;
-        }
-        int m = 0;
         for (int a = 0; a < nl; a++)
             for (int b = 0; b < nl; b++) {
                 if (lab[a] > lab[b])
@@ -1519,12 +1501,7 @@ MC_EXPORT i64 sn_volume_matrix(const double *Nq, const u16 *qlab, const i64 *sta
                     n++;
                 }
                 val[slot[i]] += x;
-                if (m < 3)
-                    pslot[m++] = slot[i];
             }
-        pnl = nl;
-        plab[0] = nl > 0 ? lab[0] : 0;
-        plab[1] = nl > 1 ? lab[1] : 0;
     }
     free(slot);
     return n;

@@ -288,9 +288,8 @@ def guard(V, T, nvs, tv_anchor, groups, raw_pos, M, tvec, place, quad, start, in
         near[new] = True
         near[quad_ring(new)] = True
         sel = np.flatnonzero(np.add.reduceat(near[smoothing_ids(gv)].astype(np.int64), gs[:-1]) > 0)
-        gs_new = np.concatenate([[0], np.cumsum(gs[sel + 1] - gs[sel])]).astype(np.int64)
-        gv = np.concatenate([gv[gs[k]:gs[k + 1]] for k in sel]).astype(np.int32) if len(sel) else gv[:0]
-        gs = gs_new
+        gv = np.ascontiguousarray(_gather(gs, gv, sel), dtype=np.int32)
+        gs = np.concatenate([[0], np.cumsum(gs[sel + 1] - gs[sel])]).astype(np.int64)
         if len(gs) <= 1:
             break
     return V, rounds, int(back.sum())
